@@ -1,0 +1,38 @@
+"""Lazy multi-run analysis of chute-flow run datasets.
+
+Open runs with `open_runs` (re-exported from `datasets.reader`), then call plain functions
+of the resulting `xarray.Dataset`; results are lazy (dask-backed) datasets with units and
+their own parameters in ``attrs``; plots take ``ax=None`` and return the Axes.
+
+Modules: `profiles` (Figs. 12, 13), `segregation` (Figs. 1-4, 7-10, segregation time),
+`fits` (sqrt law, power law, climb rate: Figs. 4, 11), `ensemble` (means, errors, groups),
+`plots`, `render` (snapshots and animations: Figs. 5, 6), `synthetic` (runs with planted
+answers), `cli` (``chute-analyze``).
+"""
+
+from analysis.ensemble import as_runs, mean_and_sem, over_runs
+from analysis.errors import AnalysisError
+from analysis.fits import fit_data, linear_fit, power_law, rise_rate, sqrt_law
+from analysis.plots import plot_curve, plot_fit, plot_profile, plot_scalar
+from analysis.profiles import layer_profile, per_run_profile, spin_profile, velocity_profile
+from analysis.render import animate, snapshot, snapshots
+from analysis.segregation import (
+    completion_time,
+    flow_speed,
+    height_vs_distance,
+    height_vs_time,
+    large_height,
+    segregation_time,
+    speed_vs_height,
+    time_series,
+)
+from datasets.reader import open_run, open_runs
+
+__all__ = [
+    "AnalysisError", "animate", "as_runs", "completion_time", "fit_data", "over_runs",
+    "flow_speed", "height_vs_distance", "height_vs_time", "large_height", "layer_profile",
+    "linear_fit", "mean_and_sem", "open_run", "open_runs", "per_run_profile", "plot_curve",
+    "plot_fit", "plot_profile", "plot_scalar", "power_law", "rise_rate", "segregation_time",
+    "snapshot", "snapshots", "speed_vs_height", "spin_profile", "sqrt_law", "time_series",
+    "velocity_profile",
+]

@@ -1,0 +1,324 @@
+"""Synthetic run files with planted answers, for tests, the tour notebook and benchmarks.
+
+A `SyntheticRun` describes a run whose observables follow closed forms (no dynamics):
+
+- flow speed ``v(t) = U (1 - exp(-t / tau))`` and mean downstream distance
+  ``x(t) = U (t - tau (1 - exp(-t / tau)))``;
+- mean large-grain height ``H(t) = min(h0 + alpha sqrt(x(t)), h_top)`` (the sqrt law), or
+  ``min(h0 + rise_rate t, h_top)`` when `rise_rate` is set (a steady climb, paper Fig. 11);
+- layer profiles ``vx_layer = shear_rate * z`` and ``omega_layer = spin`` below the surface,
+  empty layers (count 0, NaN values) above it;
+- optional Gaussian noise of standard deviation `noise` on heights, speed and profiles.
+
+Per-grain series (``grain_fields``) are illustrative only: grains sit on a lattice and drift
+downstream; the large grains' mean height equals ``H(t)`` exactly. Files are written through
+`datasets.writer.RunWriter`, so they obey the schema like simulator output.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import pathlib
+from collections.abc import Iterator, Sequence
+from dataclasses import asdict, dataclass, field, replace
+
+import numpy as np
+import xarray as xr
+
+from datasets import schema
+from datasets.writer import RunLayout, RunWriter
+
+BASE_DIAMETER = 2.0 / 3.0  # MODEL.md: small diameter reduced by a third
+DT = 1e-3
+SETTLE_STEPS = 20_000
+
+
+@dataclass(frozen=True)
+class SyntheticRun:
+    """A run with closed-form observables (see the module docstring); all reduced units.
+
+    Parameters
+    ----------
+    beta_deg, d_large, rotation, seed : run parameters stored like the simulator's.
+    n_small, n_large : int
+        Grain counts.
+    run_id : str, optional
+        Defaults to ``"synthetic-b<beta>-D<d_large>-s<seed>"``.
+    chute_length : float
+        Period of the chute in x.
+    n_time : int
+        Records from t = 0 to `t_end` inclusive.
+    t_end : float
+        Time of the last record.
+    n_layer, layer_width : int, float
+        Layers ``[k w, (k + 1) w)`` for k = 0 .. n_layer - 1.
+    surface : float
+        Surface height (constant).
+    shear_rate, spin : float
+        Planted profile slope d vx / d z and constant angular velocity.
+    speed, spinup_time : float
+        Final flow speed U and its spin-up time tau.
+    alpha, h0, h_top : float
+        Sqrt-law prefactor, initial and final mean large-grain height
+        (`h_top` defaults to ``surface - d_large / 2``).
+    rise_rate : float, optional
+        Steady climb rate instead of the sqrt law.
+    noise : float
+        Standard deviation of the Gaussian noise (0: exact).
+    grain_fields : tuple of str
+        Per-grain series to store.
+    chunk_records : int
+        Time chunk of the per-grain and profile variables in the file.
+    """
+
+    beta_deg: float = 20.0
+    d_large: float = 2.0
+    n_small: int = 200
+    n_large: int = 4
+    rotation: bool = True
+    seed: int = 0
+    run_id: str | None = None
+    chute_length: float = 75.0
+    n_time: int = 41
+    t_end: float = 400.0
+    n_layer: int = 40
+    layer_width: float = 1.0
+    surface: float = 30.0
+    shear_rate: float = 0.1
+    spin: float = -0.05
+    speed: float = 3.0
+    spinup_time: float = 10.0
+    alpha: float = 0.5
+    h0: float = 8.0
+    h_top: float | None = None
+    rise_rate: float | None = None
+    noise: float = 0.0
+    grain_fields: tuple[str, ...] = ("x", "y")
+    chunk_records: int = 16
+    extra_attrs: dict = field(default_factory=dict)
+
+    # --- planted answers ----------------------------------------------------------------
+
+    @property
+    def n_grain(self) -> int:
+        return self.n_small + self.n_large
+
+    @property
+    def top(self) -> float:
+        """Final (plateau) mean large-grain height."""
+        return self.surface - self.d_large / 2 if self.h_top is None else self.h_top
+
+    @property
+    def times(self) -> np.ndarray:
+        """(n_time,) record times [reduced time since the tilt]."""
+        return np.linspace(0.0, self.t_end, self.n_time)
+
+    def flow_speed(self, t):
+        """Mean downstream velocity v(t)."""
+        return self.speed * (1.0 - np.exp(-np.asarray(t) / self.spinup_time))
+
+    def distance(self, t):
+        """Mean downstream distance x(t) = integral of v from 0 to t."""
+        t = np.asarray(t, dtype=float)
+        tau = self.spinup_time
+        return self.speed * (t - tau * (1.0 - np.exp(-t / tau)))
+
+    def mean_height(self, t):
+        """Mean large-grain height H(t), noise-free."""
+        t = np.asarray(t, dtype=float)
+        if self.rise_rate is not None:
+            h = self.h0 + self.rise_rate * t
+        else:
+            h = self.h0 + self.alpha * np.sqrt(self.distance(t))
+        return np.minimum(h, self.top)
+
+    def min_height(self, t):
+        """Minimum large-grain height: trails H(t) by a gap that closes at the top."""
+        h = self.mean_height(t)
+        return h - 4.0 * (self.top - h) / max(self.top - self.h0, 1e-12)
+
+    def time_to_reach(self, height: float) -> float:
+        """Exact time at which H(t) reaches `height` (inf if it never does)."""
+        if height <= self.h0:
+            return 0.0
+        if height > self.top:
+            return math.inf
+        if self.rise_rate is not None:
+            return (height - self.h0) / self.rise_rate
+        x_target = ((height - self.h0) / self.alpha) ** 2
+        lo, hi = 0.0, max(self.t_end, 1.0)
+        while self.distance(hi) < x_target:
+            hi *= 2
+        for _ in range(200):  # bisection: x(t) is monotone
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if self.distance(mid) < x_target else (lo, mid)
+        return hi
+
+    # --- file content ----------------------------------------------------------------------
+
+    @property
+    def base_x(self) -> np.ndarray:
+        """(n_base,) base disk centres, spacing 1.1 d_base rounded to a whole count."""
+        n = round(self.chute_length / (1.1 * BASE_DIAMETER))
+        return (np.arange(n) + 0.5) * self.chute_length / n
+
+    def layout(self) -> RunLayout:
+        return RunLayout(n_grain=self.n_grain, n_layer=self.n_layer, n_base=self.base_x.size,
+                         rotation=self.rotation, grain_fields=tuple(self.grain_fields),
+                         chunk_records=self.chunk_records)
+
+    def attrs(self) -> dict:
+        """Global attributes for `RunWriter.create` (param_* as the simulator names them)."""
+        run_id = self.run_id or f"synthetic-b{self.beta_deg:g}-D{self.d_large:g}-s{self.seed}"
+        n_base = self.base_x.size
+        scene = {k: v for k, v in asdict(self).items() if k != "extra_attrs"}
+        attrs = {
+            "run_id": run_id,
+            "seed": int(self.seed),
+            "scene_json": json.dumps(scene, sort_keys=True),
+            "software_version": "synthetic",
+            "command_line": "analysis.synthetic",
+            "dt": DT,
+            "layer_width": float(self.layer_width),
+            "chute_length": float(self.chute_length),
+            "base_diameter": BASE_DIAMETER,
+            "base_spacing": self.chute_length / n_base,
+            "rotation": bool(self.rotation),
+            "title": "synthetic chute-flow run with planted answers",
+            "param_protocol_beta_deg": float(self.beta_deg),
+            "param_grains_d_large": float(self.d_large),
+            "param_grains_d_small_min": 1.0,
+            "param_grains_n_small": int(self.n_small),
+            "param_grains_n_large": int(self.n_large),
+            "param_contact_mu": 0.5,
+            "param_contact_gamma_n": 100.0,
+            "param_contact_gamma_s": 100.0 if self.rotation else 0.0,
+            "param_protocol_g": 10.0,
+        }
+        attrs.update(self.extra_attrs)
+        return attrs
+
+    def static(self) -> dict:
+        """Arguments of `RunWriter.write_static`."""
+        d = np.concatenate([np.ones(self.n_small), np.full(self.n_large, self.d_large)])
+        species = np.concatenate([np.full(self.n_small, schema.SMALL, np.int8),
+                                  np.full(self.n_large, schema.LARGE, np.int8)])
+        lo = np.arange(self.n_layer) * self.layer_width
+        return {"diameter": d, "mass": d ** 2, "species": species, "base_x": self.base_x,
+                "layer_bounds": np.stack([lo, lo + self.layer_width], axis=1)}
+
+    def _lattice(self) -> tuple[np.ndarray, np.ndarray]:
+        # Small grains on rows below the surface, large grains spread along x.
+        n_rows = max(1, int(self.surface) - 1)
+        per_row = math.ceil(self.n_small / n_rows) if self.n_small else 1
+        k = np.arange(self.n_small)
+        xs = ((k % per_row) + 0.5) * self.chute_length / per_row
+        ys = 0.5 + (k // per_row) * (self.surface - 1.0) / n_rows
+        xl = (np.arange(self.n_large) + 0.5) * self.chute_length / max(self.n_large, 1)
+        return np.concatenate([xs, xl]), np.concatenate([ys, np.zeros(self.n_large)])
+
+    def records(self) -> Iterator[dict]:
+        """One dict per record: ``time``, ``step`` and every record variable of the layout."""
+        rng = np.random.default_rng(self.seed)
+        noise = (lambda shape=None: rng.normal(0.0, self.noise, shape)) if self.noise else (
+            lambda shape=None: 0.0 if shape is None else np.zeros(shape))
+        z = (np.arange(self.n_layer) + 0.5) * self.layer_width
+        filled = z < self.surface
+        n_filled = max(int(filled.sum()), 1)
+        x0, y0 = self._lattice()
+        offsets = np.linspace(-1.0, 1.0, self.n_large) if self.n_large > 1 else np.zeros(
+            self.n_large)
+        large = slice(self.n_small, self.n_grain)
+        profile_steps = round(self.t_end / max(self.n_time - 1, 1) / DT)
+        ybar = max(float(np.mean(y0[: self.n_small])) if self.n_small else 1.0, 1e-9)
+        for t in self.times:
+            v, xd = float(self.flow_speed(t)), float(self.distance(t))
+            h, hmin = float(self.mean_height(t)), float(self.min_height(t))
+            has_large = self.n_large > 0
+            rec = {
+                "time": float(t),
+                "step": SETTLE_STEPS + round(t / DT),
+                "mean_vx": v + noise(),
+                "mean_height_large": h + noise() if has_large else np.nan,
+                "min_height_large": hmin + noise() if has_large else np.nan,
+                "mean_height_small": self.surface / 2,
+                "mean_downstream_distance": xd,
+                "surface_height": self.surface,
+                "kinetic_energy": 0.5 * self.n_grain * v ** 2,
+                "max_overlap": 0.01,
+                "neighbor_rebuilds": 5,
+                "profile_steps": profile_steps if t > 0 else 0,
+                "vx_layer": np.where(filled, self.shear_rate * z + noise(z.shape), np.nan),
+                "count_layer": np.where(filled, self.n_grain / n_filled, 0.0),
+                "count_large_layer": np.where(
+                    (z - self.layer_width / 2 <= h) & (h < z + self.layer_width / 2),
+                    float(self.n_large), 0.0),
+                "area_fraction_layer": np.where(filled, 0.8, 0.0),
+            }
+            if self.rotation:
+                rec["rotational_energy"] = 0.01 * self.n_grain
+                rec["omega_layer"] = np.where(filled, self.spin + noise(z.shape), np.nan)
+            y = y0.copy()
+            y[large] = h + offsets * (h - hmin)
+            vx = v * y / ybar
+            grain = {"x": x0 + xd * y / ybar, "y": y, "vx": vx, "vy": np.zeros_like(y),
+                     "omega": np.full_like(y, self.spin)}
+            for name in self.layout().grain_fields:
+                rec[name] = grain[name]
+            yield rec
+
+    # --- output ------------------------------------------------------------------------------
+
+    def write(self, path: str | os.PathLike, *, overwrite: bool = False) -> pathlib.Path:
+        """Write the run through `RunWriter`; returns the final path."""
+        writer = RunWriter.create(path, self.layout(), self.attrs(), overwrite=overwrite)
+        with writer:
+            writer.write_static(**self.static())
+            writer.log_event("tilt", f"tilt to beta = {self.beta_deg:g} deg", time=0.0,
+                             step=SETTLE_STEPS)
+            for rec in self.records():
+                writer.append(**rec)
+            writer.sync()
+        return writer.final_path
+
+
+def write_runs(directory: str | os.PathLike, runs: Sequence[SyntheticRun], *,
+               stem: str = "run") -> list[pathlib.Path]:
+    """Write several synthetic runs as ``<directory>/<stem>-<i>.nc``; returns the paths."""
+    directory = pathlib.Path(directory)
+    return [run.write(directory / f"{stem}-{i:03d}.nc") for i, run in enumerate(runs)]
+
+
+def ensemble(n: int, **kwargs) -> list[SyntheticRun]:
+    """`n` runs that differ only in seed (0 .. n-1); `kwargs` set the other parameters."""
+    base = SyntheticRun(**kwargs)
+    return [replace(base, seed=base.seed + i) for i in range(n)]
+
+
+def to_dataset(run: SyntheticRun) -> xr.Dataset:
+    """The run as an in-memory dataset shaped like a file read by `datasets.open_run`."""
+    recs = list(run.records())
+    static = run.static()
+    data = {}
+    for var in run.layout().variables:
+        if var.role == schema.RECORD:
+            data[var.name] = (var.dims, np.stack([np.asarray(r[var.name]) for r in recs]))
+        elif var.role == schema.STATIC:
+            data[var.name] = (var.dims, static[var.name])
+    ds = xr.Dataset(data, coords={
+        schema.TIME: [r["time"] for r in recs],
+        "step": (schema.TIME, [r["step"] for r in recs]),
+        schema.GRAIN: np.arange(run.n_grain),
+        schema.LAYER: static["layer_bounds"].mean(axis=1),
+        "layer_bounds": ((schema.LAYER, schema.NV), static["layer_bounds"]),
+    })
+    for var in run.layout().variables:
+        if var.name in ds.variables:
+            ds[var.name].attrs.update({"long_name": var.long_name,
+                                       **({"units": var.units} if var.units else {})})
+    attrs = run.attrs()
+    attrs["run_status"] = schema.RUN_STATUS_COMPLETED
+    ds.attrs = {k: (int(v) if isinstance(v, bool) else v) for k, v in attrs.items()}
+    return ds

@@ -1,0 +1,238 @@
+"""The run-dataset contract (schema version 1): dimensions, variables and attributes.
+
+One table drives the writer, the validator and the reader, so the three cannot drift apart.
+Everything is in reduced units (MODEL.md): length = small-grain diameter, mass = mass of a
+unit-diameter grain, energy = LJ epsilon; CF wants ``units = "1"`` for such quantities and the
+scales are stated in the global ``comment``.
+
+Layout of one run file::
+
+    dimensions  time (unlimited), grain, layer, nv = 2, base, event (unlimited)
+    coords      time(time), step(time), grain(grain), layer(layer), layer_bounds(layer, nv)
+    static      diameter, mass, species (grain); base_x (base)
+    records     per grain (time, grain): x, y, vx, vy, omega         -- opt-in per scene
+                per sample (time): mean_vx, mean_height_large, ...
+                profiles (time, layer): vx_layer, omega_layer, count_layer, ...
+    events      event_time, event_step, event_kind, event_message (event)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+SCHEMA_NAME = "chute-run"
+SCHEMA_VERSION = "1.0"
+SCHEMA_MAJOR = 1
+CONVENTIONS = "CF-1.11"
+
+# Dimension names: the only place they are spelled.
+TIME, GRAIN, LAYER, NV, BASE, EVENT = "time", "grain", "layer", "nv", "base", "event"
+RUN = "run"  # added by the multi-run reader, never stored in a file
+
+# Species codes of the `species` variable.
+SMALL, LARGE = 0, 1
+
+# Event kinds of the `event_kind` variable (flag_values / flag_meanings).
+EVENT_KINDS = {
+    "run_start": 0,
+    "settle_start": 1,
+    "settle_end": 2,
+    "tilt": 3,
+    "flush": 4,
+    "restart": 5,
+    "run_end": 6,
+    "warning": 7,
+}
+
+# Values of the global `run_status` attribute. A failed run is "failed: <reason>".
+RUN_STATUS_RUNNING = "running"
+RUN_STATUS_COMPLETED = "completed"
+RUN_STATUS_INTERRUPTED = "interrupted"
+RUN_STATUS_FAILED_PREFIX = "failed"
+
+# When a variable is present. None: always. "rotation": only for scenes with the transverse
+# force (rotating grains). "grain_field": per-grain series the scene asked for in
+# output.grain_fields (and, for omega, only when rotating). "large": only when the run has
+# large grains (their heights are undefined otherwise).
+ALWAYS, ROTATION, GRAIN_FIELD = None, "rotation", "grain_field"
+
+# Role of a variable: "coord" and "static" are written once (or per record for the time
+# coordinates), "record" is appended every sample, "event" every event.
+COORD, STATIC, RECORD, EVENT_ROLE = "coord", "static", "record", "event"
+
+
+@dataclass(frozen=True)
+class Var:
+    name: str
+    dims: tuple[str, ...]
+    dtype: str  # numpy dtype string; "str" for variable-length strings
+    long_name: str
+    role: str
+    units: str | None = "1"
+    when: str | None = ALWAYS
+    attrs: dict = field(default_factory=dict)
+
+
+_PROFILE_CELLS = "time: mean layer: mean"
+_PROFILE_COMMENT = (
+    "accumulated over every integration step of the sample interval ending at this time "
+    "(profile_steps of them), averaged horizontally over the whole chute length; a grain "
+    "belongs to the layer that holds its centre"
+)
+
+VARIABLES: tuple[Var, ...] = (
+    # --- coordinates -------------------------------------------------------------------
+    Var("time", (TIME,), "f8", "time since the tilt", COORD,
+        attrs={"comment": "reduced time units; t = 0 at the tilt, negative during settling"}),
+    Var("step", (TIME,), "i8", "integration step since the start of the run", COORD, units=None),
+    Var("grain", (GRAIN,), "i4", "grain index", COORD, units=None),
+    Var("layer", (LAYER,), "f8", "height of the layer centre above the base line", COORD,
+        attrs={"axis": "Z", "positive": "up", "bounds": "layer_bounds"}),
+    Var("layer_bounds", (LAYER, NV), "f8", "layer lower and upper height", COORD),
+    # --- static per grain / base --------------------------------------------------------
+    Var("diameter", (GRAIN,), "f8", "grain diameter", STATIC),
+    Var("mass", (GRAIN,), "f8", "grain mass", STATIC),
+    Var("species", (GRAIN,), "i1", "grain species", STATIC, units=None,
+        attrs={"flag_values": [SMALL, LARGE], "flag_meanings": "small large"}),
+    Var("base_x", (BASE,), "f8", "downstream position of the fixed base disks", STATIC,
+        attrs={"comment": "base disk centres lie on the line y = 0"}),
+    # --- per-grain series (opt-in) --------------------------------------------------------
+    Var("x", (TIME, GRAIN), "f8", "downstream position of the grain centre, unwrapped",
+        RECORD, when=GRAIN_FIELD,
+        attrs={"comment": "periodic images are unwrapped: x - x(time=0) is the distance travelled"}),
+    Var("y", (TIME, GRAIN), "f8", "height of the grain centre above the base line", RECORD,
+        when=GRAIN_FIELD),
+    Var("vx", (TIME, GRAIN), "f8", "downstream velocity", RECORD, when=GRAIN_FIELD),
+    Var("vy", (TIME, GRAIN), "f8", "cross-flow (upward) velocity", RECORD, when=GRAIN_FIELD),
+    Var("omega", (TIME, GRAIN), "f8", "angular velocity, counter-clockwise positive", RECORD,
+        when=GRAIN_FIELD),
+    # --- per-sample scalars ---------------------------------------------------------------
+    Var("mean_vx", (TIME,), "f8", "mean downstream velocity of all grains (flow speed)", RECORD),
+    Var("mean_height_large", (TIME,), "f8", "mean height of the large grains", RECORD,
+        attrs={"comment": "NaN when the run has no large grains"}),
+    Var("min_height_large", (TIME,), "f8", "minimum height of the large grains", RECORD,
+        attrs={"comment": "NaN when the run has no large grains"}),
+    Var("mean_height_small", (TIME,), "f8", "mean height of the small grains", RECORD),
+    Var("mean_downstream_distance", (TIME,), "f8",
+        "mean downstream distance travelled by all grains since the tilt", RECORD),
+    Var("surface_height", (TIME,), "f8", "height of the free surface", RECORD,
+        attrs={"comment": "mean over columns of width 2 of the highest grain top (y + d/2) in "
+                          "each column"}),
+    Var("kinetic_energy", (TIME,), "f8", "translational kinetic energy of all grains", RECORD),
+    Var("rotational_energy", (TIME,), "f8", "rotational kinetic energy of all grains", RECORD,
+        when=ROTATION),
+    Var("max_overlap", (TIME,), "f8",
+        "largest overlap (d_i + d_j)/2 - r_ij among contacts at the sample, over the pair "
+        "contact distance", RECORD),
+    Var("neighbor_rebuilds", (TIME,), "i8", "neighbour-list rebuilds since the previous sample",
+        RECORD, units=None),
+    # --- layer profiles -------------------------------------------------------------------
+    Var("profile_steps", (TIME,), "i8", "integration steps accumulated in the layer profiles",
+        RECORD, units=None),
+    Var("vx_layer", (TIME, LAYER), "f8", "layer-mean downstream velocity", RECORD,
+        attrs={"cell_methods": _PROFILE_CELLS, "comment": _PROFILE_COMMENT}),
+    Var("omega_layer", (TIME, LAYER), "f8", "layer-mean angular velocity, counter-clockwise "
+        "positive", RECORD, when=ROTATION,
+        attrs={"cell_methods": _PROFILE_CELLS, "comment": _PROFILE_COMMENT}),
+    Var("count_layer", (TIME, LAYER), "f8", "mean number of grains in the layer", RECORD,
+        attrs={"cell_methods": _PROFILE_CELLS, "comment": _PROFILE_COMMENT}),
+    Var("count_large_layer", (TIME, LAYER), "f8", "mean number of large grains in the layer",
+        RECORD, attrs={"cell_methods": _PROFILE_CELLS, "comment": _PROFILE_COMMENT}),
+    Var("area_fraction_layer", (TIME, LAYER), "f8",
+        "area of the grains whose centre lies in the layer over the layer area", RECORD,
+        attrs={"cell_methods": _PROFILE_CELLS, "comment": _PROFILE_COMMENT}),
+    # --- event log ------------------------------------------------------------------------
+    Var("event_time", (EVENT,), "f8", "time of the event since the tilt", EVENT_ROLE),
+    Var("event_step", (EVENT,), "i8", "integration step of the event", EVENT_ROLE, units=None),
+    Var("event_kind", (EVENT,), "i1", "kind of event", EVENT_ROLE, units=None,
+        attrs={"flag_values": list(EVENT_KINDS.values()),
+               "flag_meanings": " ".join(EVENT_KINDS)}),
+    Var("event_message", (EVENT,), "str", "event description", EVENT_ROLE, units=None),
+)
+
+VARIABLES_BY_NAME = {v.name: v for v in VARIABLES}
+
+# Per-grain series a scene may ask for (output.grain_fields).
+GRAIN_FIELDS = ("x", "y", "vx", "vy", "omega")
+
+# Global attributes every run file carries (besides param_* and the CF ones).
+REQUIRED_ATTRS = (
+    "Conventions", "title", "institution", "source", "history", "references", "comment",
+    "schema_name", "schema_version", "run_id", "run_status", "seed", "scene_json",
+    "software_version", "command_line", "date_created", "rotation", "height_reference",
+    "dt", "layer_width", "chute_length", "base_diameter", "base_spacing",
+)
+
+# Prefix of the typed scene-parameter attributes: param_<section>_<key>, e.g.
+# param_protocol_beta_deg. Booleans are stored as int8 0/1 (netCDF has no bool).
+PARAM_PREFIX = "param_"
+
+# Run parameters the multi-run reader lifts to coordinates along `run`:
+# coordinate name -> global attribute.
+RUN_COORDINATES = {
+    "beta_deg": "param_protocol_beta_deg",
+    "d_large": "param_grains_d_large",
+    "d_small_min": "param_grains_d_small_min",
+    "n_small": "param_grains_n_small",
+    "n_large": "param_grains_n_large",
+    "rotation": "rotation",
+    "mu": "param_contact_mu",
+    "gamma_n": "param_contact_gamma_n",
+    "gamma_s": "param_contact_gamma_s",
+    "g": "param_protocol_g",
+    "dt": "dt",
+    "seed": "seed",
+    "run_status": "run_status",
+}
+
+
+def expected_variables(*, rotation: bool, grain_fields: tuple[str, ...] | list[str]) -> list[Var]:
+    """The variables a file of this kind must hold (and the only ones it may hold)."""
+    out = []
+    for v in VARIABLES:
+        if v.when == ROTATION and not rotation:
+            continue
+        if v.when == GRAIN_FIELD:
+            if v.name not in grain_fields or (v.name == "omega" and not rotation):
+                continue
+        out.append(v)
+    return out
+
+
+# --- additions used by the writer, validator and reader (names above are frozen) ----------
+
+# Global attributes the writer sets itself; a caller may not pass them.
+WRITER_ATTRS = ("Conventions", "schema_name", "schema_version", "run_status", "date_created")
+
+# Global attributes with defaults in datasets.cf that a caller may override
+# (``history`` is extended, not replaced: the writer appends its own line).
+DEFAULTED_ATTRS = ("title", "institution", "source", "references", "comment",
+                   "height_reference", "history")
+
+# Further global attributes a caller may add (ACDD-style discovery metadata, provenance).
+OPTIONAL_ATTRS = ("summary", "keywords", "license", "creator_name", "creator_email",
+                  "project", "acknowledgement", "resumed_from", "date_modified")
+
+
+def parse_schema_version(text: str) -> tuple[int, int]:
+    """``"1.0"`` -> ``(1, 0)``; raises ValueError for anything that is not ``MAJOR.MINOR``."""
+    major, minor = str(text).strip().split(".")
+    return int(major), int(minor)
+
+
+def is_run_status(text: str) -> bool:
+    """Whether `text` is a valid ``run_status`` value."""
+    return text in (RUN_STATUS_RUNNING, RUN_STATUS_COMPLETED, RUN_STATUS_INTERRUPTED) or (
+        text == RUN_STATUS_FAILED_PREFIX or text.startswith(RUN_STATUS_FAILED_PREFIX + ": ")
+    )
+
+
+def record_variables(*, rotation: bool, grain_fields: tuple[str, ...] | list[str]) -> list[Var]:
+    """The per-sample variables `RunWriter.append` takes (time and step excluded)."""
+    return [v for v in expected_variables(rotation=rotation, grain_fields=grain_fields)
+            if v.role == RECORD]
+
+# Boundary variables (CF 7.1) share their parent coordinate's long_name and units; CF
+# checkers warn when they repeat them, so neither attribute is written (nor required) for
+# these. The table's long_name documents them all the same.
+BOUNDS_VARIABLES = frozenset(v.attrs["bounds"] for v in VARIABLES if "bounds" in v.attrs)

@@ -1,0 +1,245 @@
+"""The engine: owns the state and the buffers, picks the kernel variant, explains failures.
+
+``Engine(scene)`` builds the initial configuration (seeded by ``scene.seed``), selects
+``advance_frictional`` or ``advance_frictionless`` once, and advances any number of steps
+with `advance`. It knows nothing about files: `sim.simulation` drives it and samples it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from sim.build import base_positions, initial_grains
+from sim.config import Scene
+from sim.kernels import status as st
+from sim.kernels.advance import advance_frictional, advance_frictionless
+from sim.kernels.forces import contact_forces_frictional, contact_forces_frictionless
+from sim.kernels.neighbors import build_pairs
+from sim.kernels.observe import max_overlap, surface_height
+from sim.state import State, allocate_state
+
+# A grain may move at most this fraction of its radius in one step; beyond it the contact
+# forces are no longer resolved and the run is stopped (status TOO_FAST).
+MAX_STEP_FRACTION = 0.2
+# Columns for the free-surface height (see datasets.schema: surface_height).
+SURFACE_COLUMN_WIDTH = 2.0
+
+
+class UnstableRunError(RuntimeError):
+    """The integration went unphysical; the message names the step, the grain and a cure."""
+
+    def __init__(self, message: str, *, step: int, grain: int, status: int):
+        super().__init__(message)
+        self.step, self.grain, self.status = step, grain, status
+
+
+class Engine:
+    """Advance one scene. Attributes: ``state``, ``step`` (since the start), ``scene``."""
+
+    def __init__(self, scene: Scene, *, rng: np.random.Generator | None = None):
+        self.scene = scene
+        self.rng = rng if rng is not None else np.random.default_rng(scene.seed)
+        self.rotating = scene.rotating
+        ch = scene.chute
+        grains = initial_grains(scene, self.rng)
+        self.base_x = base_positions(scene)
+        self.state: State = allocate_state(grains, self.base_x, ch.base_diameter, ch.length,
+                                           self.rotating)
+        self.species = grains.species
+        self.step = 0
+        self.tilt_step: int | None = None
+        self.rebuilds = 0
+        self._diag = np.zeros(st.DIAG_SIZE, dtype=np.int64)
+        n = self.state.n
+        self.max_radius = float(self.state.radius.max())
+        reach = 2 * self.max_radius + scene.neighbor.skin
+        n_cols = int(ch.length / reach)
+        if n_cols < 3:  # validate_scene prevents it; the half-stencil cell list relies on it
+            raise ValueError(f"chute.length = {ch.length:g} must be at least 3 x {reach:g} "
+                             "(largest diameter + neighbor.skin)")
+        rows = max(64, 2 * n // n_cols + 8)
+        if ch.top_wall:
+            rows = max(rows, int(ch.height / reach) + 8)
+        self._cell_of = np.zeros(n, np.int64)
+        self._cell_items = np.zeros(n, np.int64)
+        self._cell_start = np.zeros(rows * n_cols + 1, np.int64)
+        self._cell_fill = np.zeros(rows * n_cols + 1, np.int64)
+        self._pair_i = np.zeros(4 * n + 64, np.int64)
+        self._pair_j = np.zeros(4 * n + 64, np.int64)
+        self._n_pairs = np.zeros(1, np.int64)
+        self._x_ref = np.zeros(self.state.n_mobile)
+        self._y_ref = np.zeros(self.state.n_mobile)
+        self._disp_range = np.zeros(2)  # half range of displacements since the build
+        # layer profile accumulators
+        self.n_layers = max(int(math.ceil(ch.height / scene.output.layer_width)), 1)
+        self._sum_vx = np.zeros(self.n_layers)
+        self._sum_omega = np.zeros(self.n_layers) if self.rotating else None
+        self._count = np.zeros(self.n_layers)
+        self._count_large = np.zeros(self.n_layers)
+        self._area = np.zeros(self.n_layers)
+        self._profile_steps = np.zeros(1, np.int64)
+        self.accumulate_profiles = True
+        self.set_gravity(tilted=scene.protocol.settle_steps == 0)
+        self._rebuild()
+        self._evaluate_forces()
+
+    # --- gravity and time ---------------------------------------------------------------
+    def set_gravity(self, *, tilted: bool) -> None:
+        pr = self.scene.protocol
+        g = pr.g if pr.gravity else 0.0
+        beta = math.radians(pr.beta_deg) if tilted else 0.0
+        self.gx, self.gy = g * math.sin(beta), -g * math.cos(beta)
+
+    def tilt(self) -> None:
+        """Rotate gravity to the chute angle; t = 0 and downstream distance 0 start here."""
+        self.set_gravity(tilted=True)
+        self.tilt_step = self.step
+
+    @property
+    def time(self) -> float:
+        """Time since the tilt (negative while settling)."""
+        ref = self.tilt_step if self.tilt_step is not None else self.scene.protocol.settle_steps
+        return (self.step - ref) * self.scene.protocol.dt
+
+    # --- stepping -----------------------------------------------------------------------
+    def _rebuild(self) -> None:
+        s = self.state
+        while True:
+            n = build_pairs(s.x, s.y, s.radius, s.n_mobile, self.scene.chute.length,
+                            self.scene.neighbor.skin, self.max_radius, self._cell_of,
+                            self._cell_start, self._cell_fill, self._cell_items,
+                            self._pair_i, self._pair_j)
+            if n <= self._pair_i.size:
+                break
+            self._grow_pairs(n)
+        self._n_pairs[0] = n
+        m = s.n_mobile
+        self._x_ref[:] = s.x[:m] + s.image_x[:m] * self.scene.chute.length
+        self._y_ref[:] = s.y[:m]
+        self._disp_range[:] = 0.0
+        self.rebuilds += 1
+
+    def _grow_pairs(self, needed: int) -> None:
+        cap = int(needed * 1.5) + 64
+        self._pair_i = np.zeros(cap, np.int64)
+        self._pair_j = np.zeros(cap, np.int64)
+
+    def _evaluate_forces(self) -> None:
+        s, c = self.state, self.scene.contact
+        args = (s.x, s.y, s.vx, s.vy)
+        if self.rotating:
+            contact_forces_frictional(*args, s.omega, s.radius, self._pair_i, self._pair_j,
+                                      self._n_pairs[0], self.scene.chute.length, c.gamma_n,
+                                      c.gamma_s, c.mu, s.fx, s.fy, s.torque)
+        else:
+            contact_forces_frictionless(*args, s.radius, self._pair_i, self._pair_j,
+                                        self._n_pairs[0], self.scene.chute.length, c.gamma_n,
+                                        s.fx, s.fy)
+
+    def advance(self, n_steps: int) -> None:
+        """Advance ``n_steps`` steps; raises UnstableRunError at the first bad step."""
+        resume = False
+        left = int(n_steps)
+        while left > 0 or resume:
+            status, done = self._call_kernel(left, resume)
+            self.step += done
+            left -= done
+            resume = False
+            if status == st.OK:
+                continue
+            if status == st.PAIR_OVERFLOW:
+                self._grow_pairs(int(self._diag[st.DIAG_PAIRS_NEEDED]))
+                resume = True  # the interrupted step continues from its rebuild
+                continue
+            self._raise_unstable(status)
+
+    def _call_kernel(self, n_steps: int, resume: bool):
+        s, sc = self.state, self.scene
+        c, ch, o = sc.contact, sc.chute, sc.output
+        self._diag[st.DIAG_REBUILDS] = 0
+        n_layers = self.n_layers if self.accumulate_profiles else 0
+        common_tail = (o.layer_width, n_layers, o.profile_stride, self.step)
+        if self.rotating:
+            status, done = advance_frictional(
+                s.x, s.y, s.vx, s.vy, s.omega, s.fx, s.fy, s.torque, s.image_x,
+                self._x_ref, self._y_ref, s.radius, s.inv_mass, s.inv_inertia, s.is_large,
+                s.n_mobile, self._pair_i, self._pair_j, self._n_pairs, self._cell_of,
+                self._cell_start, self._cell_fill, self._cell_items, self._disp_range,
+                ch.length, ch.height, ch.top_wall, ch.base, c.gamma_n, c.gamma_s, c.mu,
+                self.gx, self.gy, sc.protocol.dt, sc.neighbor.skin, self.max_radius,
+                MAX_STEP_FRACTION, *common_tail, self._sum_vx, self._sum_omega, self._count,
+                self._count_large, self._area, self._profile_steps, n_steps, resume, self._diag)
+        else:
+            status, done = advance_frictionless(
+                s.x, s.y, s.vx, s.vy, s.fx, s.fy, s.image_x, self._x_ref, self._y_ref,
+                s.radius, s.inv_mass, s.is_large, s.n_mobile, self._pair_i, self._pair_j,
+                self._n_pairs, self._cell_of, self._cell_start, self._cell_fill,
+                self._cell_items, self._disp_range, ch.length, ch.height, ch.top_wall, ch.base, c.gamma_n,
+                self.gx, self.gy, sc.protocol.dt, sc.neighbor.skin, self.max_radius,
+                MAX_STEP_FRACTION, *common_tail, self._sum_vx, self._count, self._count_large,
+                self._area, self._profile_steps, n_steps, resume, self._diag)
+        self.rebuilds += int(self._diag[st.DIAG_REBUILDS])
+        return status, done
+
+    def _raise_unstable(self, status: int) -> None:
+        s, pr = self.state, self.scene.protocol
+        grain = int(self._diag[st.DIAG_GRAIN])
+        step = int(self._diag[st.DIAG_STEP])
+        t = (step - (self.tilt_step if self.tilt_step is not None else pr.settle_steps)) * pr.dt
+        where = f"at t = {t:.6g} (step {step})"
+        d = 2 * s.radius[grain] if 0 <= grain < s.n else float("nan")
+        if status & st.NONFINITE:
+            what = f"grain {grain} (d = {d:g}) got a non-finite position or velocity {where}"
+        elif status & st.TOO_FAST:
+            speed = math.hypot(s.vx[grain], s.vy[grain])
+            what = (f"grain {grain} (d = {d:g}) moved {speed * pr.dt / d:.3g} d in one step "
+                    f"(speed {speed:.4g}) {where}; the limit is {MAX_STEP_FRACTION / 2:g} d")
+        elif status & st.BELOW_BASE:
+            what = (f"grain {grain} (d = {d:g}) passed through the base (y = {s.y[grain]:.4g}) "
+                    f"{where}")
+        else:
+            what = f"kernel status {status} {where}"
+        cure = (f"Reduce protocol.dt (now {pr.dt:g}), or soften the scene: lower protocol.g "
+                f"(now {pr.g:g}) or protocol.beta_deg (now {pr.beta_deg:g}), or check the initial "
+                f"overlaps.")
+        raise UnstableRunError(f"unstable run: {what}. {cure}", step=step, grain=grain,
+                               status=status)
+
+    # --- observers ----------------------------------------------------------------------
+    def take_profiles(self) -> dict[str, np.ndarray]:
+        """Layer means accumulated since the last call (NaN where empty); resets the sums."""
+        n = int(self._profile_steps[0])
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out = {
+                "profile_steps": n,
+                "vx_layer": self._sum_vx / self._count,
+                "count_layer": self._count / n if n else np.full(self.n_layers, np.nan),
+                "count_large_layer": self._count_large / n if n else np.full(self.n_layers, np.nan),
+                "area_fraction_layer": (self._area / (n * self.scene.output.layer_width
+                                                      * self.scene.chute.length)
+                                        if n else np.full(self.n_layers, np.nan)),
+            }
+            if self.rotating:
+                out["omega_layer"] = self._sum_omega / self._count
+        for a in (self._sum_vx, self._sum_omega, self._count, self._count_large, self._area):
+            if a is not None:
+                a[:] = 0.0
+        self._profile_steps[0] = 0
+        return out
+
+    def unwrapped_x(self) -> np.ndarray:
+        s = self.state
+        m = s.n_mobile
+        return s.x[:m] + s.image_x[:m] * self.scene.chute.length
+
+    def max_overlap(self) -> float:
+        s = self.state
+        return float(max_overlap(s.x, s.y, s.radius, self._pair_i, self._pair_j,
+                                 self._n_pairs[0], self.scene.chute.length))
+
+    def surface_height(self) -> float:
+        s = self.state
+        return float(surface_height(s.x, s.y, s.radius, s.n_mobile, self.scene.chute.length,
+                                    SURFACE_COLUMN_WIDTH))

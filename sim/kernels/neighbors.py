@@ -1,0 +1,156 @@
+"""Cell list and Verlet pair list with a skin, periodic along x.
+
+A pair (i, j), i < j, is listed when r_ij < R_i + R_j + skin, so the list stays valid while
+every pair's separation has changed by less than the skin. A separation changes by at most
+|d_i - c| + |d_j - c| for ANY common vector c (d = displacement since the build), so with
+c the midpoint of the displacements' range (fixed base disks count, with d = 0), the list
+is rebuilt when the half range exceeds skin/2: in a sheared flow that is half as often as
+the usual "some grain moved skin/2" (the range is tracked in `sim.kernels.integrate`). Cells are at least as wide as the largest
+listed distance; the y extent follows the grains (cell rows beyond ``max_rows`` are clamped
+into the edge rows, which keeps the list exact because clamping never separates neighbours).
+Fixed base disks sit at indices >= n_mobile; base-base pairs are never listed. Pairs are
+stored as (min, max) index.
+"""
+
+from sim.kernels._jit import inline, kernel
+from sim.kernels.pairs import min_image
+
+
+@inline
+def _cell_row(y, y_lo, cell_h, n_rows):
+    r = int((y - y_lo) / cell_h)
+    if r < 0:
+        return 0
+    if r >= n_rows:
+        return n_rows - 1
+    return r
+
+
+@inline
+def _cell_col(x, cell_w, n_cols):
+    c = int(x / cell_w)
+    if c < 0:
+        return 0
+    if c >= n_cols:
+        return n_cols - 1
+    return c
+
+
+@kernel
+def build_pairs(x, y, radius, n_mobile, period, skin, max_radius,
+                cell_of, cell_start, cell_fill, cell_items, pair_i, pair_j):
+    """Rebuild the pair list; returns the number of pairs found.
+
+    Parameters
+    ----------
+    x, y : (n,) float64
+        Positions, x wrapped into [0, period).
+    radius : (n,) float64
+    n_mobile : int
+        Grains before this index move; the rest are fixed base disks.
+    cell_of, cell_items : (n,) int64 scratch
+    cell_start, cell_fill : (max_cells + 1,) int64 scratch; the row count is capped to fit
+    pair_i, pair_j : (cap,) int64
+        Output. When more pairs exist than ``cap``, the count is still returned in full (the
+        caller grows the buffers and calls again) but only ``cap`` are stored.
+    """
+    n = x.size
+    reach = 2.0 * max_radius + skin
+    n_cols = max(int(period / reach), 3)  # the half stencil needs 3 distinct columns
+    cell_w = period / n_cols
+    y_lo = y[0]
+    y_hi = y[0]
+    for i in range(n):
+        if y[i] < y_lo:
+            y_lo = y[i]
+        if y[i] > y_hi:
+            y_hi = y[i]
+    max_rows = (cell_start.size - 1) // n_cols
+    n_rows = int((y_hi - y_lo) / reach) + 1
+    cell_h = reach
+    if n_rows > max_rows:
+        n_rows = max_rows
+    n_cells = n_rows * n_cols
+
+    # counting sort of grains into cells
+    for c in range(n_cells + 1):
+        cell_start[c] = 0
+    for i in range(n):
+        c = _cell_row(y[i], y_lo, cell_h, n_rows) * n_cols + _cell_col(x[i], cell_w, n_cols)
+        cell_of[i] = c
+        cell_start[c + 1] += 1
+    for c in range(n_cells):
+        cell_start[c + 1] += cell_start[c]
+    for c in range(n_cells):
+        cell_fill[c] = cell_start[c]
+    for i in range(n):
+        c = cell_of[i]
+        cell_items[cell_fill[c]] = i
+        cell_fill[c] += 1
+
+    # Half stencil: each cell pairs with itself (later items only) and with four forward
+    # neighbours, so every pair is visited once without a j > i test. Cells are visited in
+    # order, which keeps the j accesses of consecutive pairs close in memory.
+    cap = pair_i.size
+    n_pairs = 0
+    for row in range(n_rows):
+        for col in range(n_cols):
+            cell = row * n_cols + col
+            for a in range(cell_start[cell], cell_start[cell + 1]):
+                i = cell_items[a]
+                xi = x[i]
+                yi = y[i]
+                ri = radius[i] + skin
+                i_base = i >= n_mobile
+                for nb in range(5):
+                    if nb == 0:
+                        other = cell
+                        b0 = a + 1
+                    else:
+                        r_o = row + (0 if nb == 1 else 1)
+                        if r_o >= n_rows:
+                            continue
+                        c_o = col + (1 if nb == 1 else nb - 3)  # nb 2, 3, 4: col -1, 0, +1
+                        if c_o < 0:
+                            c_o += n_cols
+                        elif c_o >= n_cols:
+                            c_o -= n_cols
+                        other = r_o * n_cols + c_o
+                        b0 = cell_start[other]
+                    for b in range(b0, cell_start[other + 1]):
+                        j = cell_items[b]
+                        if i_base and j >= n_mobile:
+                            continue
+                        dx = min_image(xi - x[j], period)
+                        dy = yi - y[j]
+                        cut = ri + radius[j]
+                        if dx * dx + dy * dy < cut * cut:
+                            if n_pairs < cap:
+                                pair_i[n_pairs] = min(i, j)
+                                pair_j[n_pairs] = max(i, j)
+                            n_pairs += 1
+    return n_pairs
+
+
+@kernel
+def brute_force_pairs(x, y, radius, n_mobile, period, skin):
+    """All listed pairs by the O(n^2) definition; for tests only."""
+    n = x.size
+    out = []
+    for i in range(n):
+        for j in range(i + 1, n):
+            if i >= n_mobile and j >= n_mobile:
+                continue
+            dx = min_image(x[i] - x[j], period)
+            dy = y[i] - y[j]
+            cut = radius[i] + radius[j] + skin
+            if dx * dx + dy * dy < cut * cut:
+                out.append((i, j))
+    return out
+
+
+@inline
+def store_reference(x, y, image_x, x_ref, y_ref, n_mobile, period):
+    for i in range(n_mobile):
+        x_ref[i] = x[i] + image_x[i] * period
+        y_ref[i] = y[i]

@@ -1,0 +1,80 @@
+"""Results stay lazy; opening many runs is cheap; analysis reaches files only through
+datasets.reader and never imports sim."""
+
+from __future__ import annotations
+
+import ast
+import pathlib
+import time
+
+import dask.array as da
+import pytest
+
+import analysis
+from analysis import fits, profiles, segregation, synthetic
+from datasets.reader import open_runs
+
+ANALYSIS_DIR = pathlib.Path(analysis.__file__).parent
+
+
+def _is_lazy(ds):
+    # n_runs is bookkeeping known before any data is read.
+    return all(isinstance(v.data, da.Array) for name, v in ds.data_vars.items()
+               if name != "n_runs")
+
+
+def _source_variables(arr) -> set[str]:
+    """File variables a dask array reads (xarray names its loads open_dataset-<var>-<token>)."""
+    names = {k[0] if isinstance(k, tuple) else k for k in dict(arr.__dask_graph__())}
+    return {n.split("-")[1] for n in names if n.startswith("open_dataset-")}
+
+
+def test_results_are_dask_backed_before_compute(beta_runs):
+    ds = open_runs(beta_runs)
+    results = {
+        "profile": profiles.velocity_profile(ds, t_min=10, by="beta_deg"),
+        "height": segregation.height_vs_time(ds),
+        "distance": segregation.height_vs_distance(ds, by="beta_deg"),
+        "seg_time": segregation.segregation_time(ds),
+        "sqrt": fits.sqrt_law(ds, by="beta_deg", n_boot=10),
+        "power": fits.power_law(ds, n_boot=5),
+        "rate": fits.rise_rate(ds),
+    }
+    for name, res in results.items():
+        assert _is_lazy(res), f"{name} is not dask-backed"
+    # Only the layer variables are read for a profile: no per-grain arrays.
+    assert _source_variables(results["profile"]["avg"].data) == {
+        "vx_layer", "count_layer", "profile_steps"}
+    assert _source_variables(results["sqrt"]["alpha"].data) <= {
+        "mean_height_large", "mean_downstream_distance"}
+
+
+def test_opening_100_small_runs_is_fast(tmp_path):
+    runs = synthetic.ensemble(100, n_small=10, n_large=1, n_time=6, n_layer=8, surface=6.0,
+                              grain_fields=("x", "y"))
+    synthetic.write_runs(tmp_path, runs)
+    t0 = time.perf_counter()
+    ds = open_runs(str(tmp_path / "*.nc"))
+    prof = profiles.velocity_profile(ds)
+    elapsed = time.perf_counter() - t0
+    assert ds.sizes["run"] == 100 and _is_lazy(prof)
+    assert elapsed < 10.0, f"opening 100 runs took {elapsed:.1f} s (> 1 s per 10 files)"
+
+
+def _imports(path: pathlib.Path) -> set[str]:
+    mods = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            mods |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            mods.add(node.module)
+    return mods
+
+
+@pytest.mark.parametrize("path", sorted(ANALYSIS_DIR.glob("*.py")), ids=lambda p: p.name)
+def test_layering(path):
+    mods = _imports(path)
+    assert not any(m == "sim" or m.startswith("sim.") for m in mods), "analysis imports sim"
+    assert "netCDF4" not in mods, "analysis reads files only through datasets.reader"
+    text = path.read_text()
+    assert "open_dataset(" not in text and "open_mfdataset(" not in text

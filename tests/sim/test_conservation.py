@@ -1,0 +1,272 @@
+"""Conservation laws of the simulator (many disks), checked against exact statements.
+
+* Free collisions (no base, no walls, no gravity; periodic in x): pair forces are equal and
+  opposite, and the torques satisfy tau_i + tau_j = -r F, so kick-drift-kick conserves total
+  momentum and total angular momentum (orbital about a fixed point, with unwrapped x, plus spin)
+  exactly, up to round-off, with friction and damping on.
+* No damping at all (gamma_n = 0, no transverse force): total energy (kinetic + the LJ potential
+  whose -d/dr is the force, shifted to vanish at r_c, + gravity) is conserved up to the
+  leapfrog's bounded O(dt^2) fluctuation.
+* The frictionless kernel is the frictional kernel with mu = 0, trajectory by trajectory.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+_TESTS = Path(__file__).resolve().parents[1]
+if str(_TESTS) not in sys.path:
+    sys.path.insert(0, str(_TESTS))
+
+from reference.two_disk_ode import inertia, lj_energy, mass  # noqa: E402
+from sim.config import scene_from_dict  # noqa: E402
+from sim.engine import Engine  # noqa: E402
+
+
+def make_scene(grains, *, dt, gamma_n, mu=0.5, gamma_s=100.0, rotation=True, base=False,
+               top_wall=False, gravity=False, beta_deg=0.0, length=12.0, height=20.0):
+    return scene_from_dict({
+        "grains": {"explicit": grains},
+        "chute": {"length": length, "height": height, "base": base, "top_wall": top_wall},
+        "protocol": {"gravity": gravity, "settle_steps": 0, "dt": dt, "steps": 1000,
+                     "beta_deg": beta_deg},
+        "contact": {"mu": mu, "gamma_n": gamma_n, "gamma_s": gamma_s, "rotation": rotation},
+    })
+
+
+def grid_grains(n_cols, n_rows, *, length, y0, dy, seed, speed=1.0, spin=0.0, jitter=0.05,
+                large_every=7):
+    """Disks on a jittered grid, every `large_every`-th of diameter 2, random velocities."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for k in range(n_cols * n_rows):
+        i, j = k % n_cols, k // n_cols
+        d = 2.0 if k % large_every == 3 else 1.0
+        out.append(dict(x=(i + 0.5) * length / n_cols + jitter * rng.uniform(-1, 1),
+                        y=y0 + dy * j + jitter * rng.uniform(-1, 1),
+                        vx=speed * rng.normal(), vy=speed * rng.normal(),
+                        omega=spin * rng.normal(), diameter=d))
+    return out
+
+
+def assert_no_initial_contacts(eng):
+    s = eng.state
+    d = 2 * s.radius
+    L = eng.scene.chute.length
+    for i in range(s.n_mobile):
+        dx = s.x - s.x[i]
+        dx -= L * np.round(dx / L)
+        r = np.hypot(dx, s.y - s.y[i])
+        r[i] = np.inf
+        assert np.all(r > 0.5 * (d + d[i])), f"grain {i} starts in contact"
+
+
+def unwrapped_x(eng):
+    s = eng.state
+    m = s.n_mobile
+    return s.x[:m] + s.image_x[:m] * eng.scene.chute.length
+
+
+# ------------------------------------------------------------------------------------------
+# momentum and angular momentum, friction on
+# ------------------------------------------------------------------------------------------
+def _momenta(eng, origin):
+    s = eng.state
+    m_ = s.n_mobile
+    d = 2 * s.radius[:m_]
+    m = mass(d)
+    x = unwrapped_x(eng) - origin[0]
+    y = s.y[:m_] - origin[1]
+    px, py = m * s.vx[:m_], m * s.vy[:m_]
+    orb = x * py - y * px
+    spin = inertia(d) * s.omega[:m_]
+    P = np.array([px.sum(), py.sum()])
+    P_scale = np.sum(np.hypot(px, py))
+    L = orb.sum() + spin.sum()
+    L_scale = np.sum(np.abs(orb)) + np.sum(np.abs(spin))
+    return P, P_scale, L, L_scale
+
+
+def _pairs_consistent_with_unwrapped(eng):
+    """Angular momentum with unwrapped x is only conserved if every interacting pair's
+    unwrapped separation is its minimum-image separation; check it for touching pairs."""
+    s = eng.state
+    xu = unwrapped_x(eng)
+    L = eng.scene.chute.length
+    d = 2 * s.radius[: s.n_mobile]
+    for i in range(s.n_mobile):
+        du = xu - xu[i]
+        dmin = du - L * np.round(du / L)
+        touching = np.hypot(dmin, s.y[: s.n_mobile] - s.y[i]) < 0.5 * (d + d[i]) * 1.05
+        assert np.allclose(du[touching], dmin[touching]), "a contact spans a periodic image"
+
+
+@pytest.mark.parametrize("gamma_n,mu,gamma_s", [(100.0, 0.5, 100.0), (10.0, 0.5, 100.0),
+                                                (0.0, 0.3, 20.0)])
+def test_momentum_and_angular_momentum_conserved_in_free_collisions(gamma_n, mu, gamma_s):
+    L = 12.0
+    grains = grid_grains(4, 4, length=L, y0=2.0, dy=2.6, seed=11, speed=1.5, spin=1.0,
+                         large_every=3)
+    # make sure some grains cross the periodic boundary
+    grains[0]["vx"], grains[4]["vx"] = -2.0, -2.0
+    grains[3]["vx"] = 2.0
+    eng = Engine(make_scene(grains, dt=1e-4, gamma_n=gamma_n, mu=mu, gamma_s=gamma_s,
+                            length=L))
+    assert eng.rotating
+    assert_no_initial_contacts(eng)
+    origin = (0.5 * L, 6.0)
+    P0, P_scale, L0, L_scale = _momenta(eng, origin)
+    w0 = eng.state.omega[: eng.state.n_mobile].copy()
+    worst_P = worst_L = 0.0
+    for _ in range(20):
+        eng.advance(500)
+        _pairs_consistent_with_unwrapped(eng)
+        P, _, Lt, _ = _momenta(eng, origin)
+        worst_P = max(worst_P, np.max(np.abs(P - P0)) / P_scale)
+        worst_L = max(worst_L, abs(Lt - L0) / L_scale)
+    s = eng.state
+    assert np.any(s.image_x[: s.n_mobile] != 0), "no grain crossed the periodic boundary"
+    assert np.max(np.abs(s.omega[: s.n_mobile] - w0)) > 0.1, "no frictional collision happened"
+    assert worst_P < 1e-12, f"relative momentum change {worst_P:.2e}"
+    assert worst_L < 1e-10, f"relative angular momentum change {worst_L:.2e}"
+
+
+def test_angular_momentum_about_any_fixed_point():
+    """Same run, several reference points: conservation about all of them (P is conserved too)."""
+    L = 12.0
+    grains = grid_grains(4, 3, length=L, y0=2.0, dy=2.6, seed=5, speed=2.0, spin=2.0)
+    eng = Engine(make_scene(grains, dt=5e-5, gamma_n=30.0, length=L))
+    origins = [(0.0, 0.0), (-40.0, 17.0), (6.0, 6.0)]
+    before = [_momenta(eng, o) for o in origins]
+    eng.advance(10000)
+    _pairs_consistent_with_unwrapped(eng)
+    for o, (P0, _, L0, Ls) in zip(origins, before):
+        _, _, Lt, _ = _momenta(eng, o)
+        assert abs(Lt - L0) < 1e-10 * Ls, (o, Lt - L0)
+
+
+# ------------------------------------------------------------------------------------------
+# energy without any damping
+# ------------------------------------------------------------------------------------------
+ENERGY_LENGTH, ENERGY_HEIGHT, G = 20.0, 12.0, 10.0
+
+
+def _energy_grains(seed=3):
+    return grid_grains(10, 3, length=ENERGY_LENGTH, y0=1.6, dy=2.2, seed=seed, speed=1.0,
+                       spin=1.0)
+
+
+def _zero_mu(eng):
+    """Run the frictional kernel with mu = 0 (the engine itself picks the frictionless one
+    when mu = 0): the engine reads scene.contact at every advance call."""
+    assert eng.rotating
+    c = dataclasses.replace(eng.scene.contact, mu=0.0)
+    eng.scene = dataclasses.replace(eng.scene, contact=c)
+    return eng
+
+
+def _total_energy(eng, gravity, beta_deg):
+    s = eng.state
+    m_ = s.n_mobile
+    d = 2 * s.radius
+    m = mass(d[:m_])
+    K = 0.5 * np.sum(m * (s.vx[:m_] ** 2 + s.vy[:m_] ** 2))
+    if s.omega is not None:
+        K += 0.5 * np.sum(inertia(d[:m_]) * s.omega[:m_] ** 2)
+    fixed = np.arange(s.n) >= m_
+    U = lj_energy(s.x, s.y, d, period_x=eng.scene.chute.length, fixed=fixed)
+    Ug = 0.0
+    if gravity:
+        b = math.radians(beta_deg)
+        # g_vec = g (sin b, -cos b): U = -m g_vec . r, with the unwrapped x
+        Ug = np.sum(m * G * (math.cos(b) * s.y[:m_] - math.sin(b) * unwrapped_x(eng)))
+    return K + U + Ug, K, U
+
+
+def _energy_series(variant, dt, gravity, beta_deg, t_end=1.0, n_samples=100):
+    rotation = variant != "rotation-off"
+    eng = Engine(make_scene(_energy_grains(), dt=dt, gamma_n=0.0,
+                            mu=0.5 if variant == "frictional-kernel-mu0" else 0.0,
+                            rotation=rotation, base=True, top_wall=True, gravity=gravity,
+                            beta_deg=beta_deg, length=ENERGY_LENGTH, height=ENERGY_HEIGHT))
+    if variant == "frictional-kernel-mu0":
+        _zero_mu(eng)
+    else:
+        assert not eng.rotating
+    assert_no_initial_contacts(eng)
+    k = int(round(t_end / dt / n_samples))
+    E, K, U = [], [], []
+    ymax = 0.0
+    for i in range(n_samples + 1):
+        if i:
+            eng.advance(k)
+        e, kin, u = _total_energy(eng, gravity, beta_deg)
+        E.append(e)
+        K.append(kin)
+        U.append(u)
+        s = eng.state
+        ymax = max(ymax, float(np.max(s.y[: s.n_mobile] + s.radius[: s.n_mobile])))
+    return np.array(E), np.array(K), np.array(U), ymax, eng
+
+
+ENERGY_CASES = [
+    pytest.param("rotation-off", False, 0.0, id="rotation-off-no-gravity"),
+    pytest.param("rotation-off", True, 0.0, id="rotation-off-gravity"),
+    pytest.param("rotation-off", True, 20.0, id="rotation-off-tilted-20deg"),
+    pytest.param("mu0", True, 0.0, id="mu0-gravity"),
+    pytest.param("frictional-kernel-mu0", True, 20.0, id="frictional-kernel-mu0-tilted"),
+]
+
+
+@pytest.mark.parametrize("variant,gravity,beta_deg", ENERGY_CASES)
+def test_energy_conserved_without_damping(variant, gravity, beta_deg):
+    dts = (1e-4, 5e-5)
+    dev = []
+    for dt in dts:
+        E, K, U, ymax, eng = _energy_series(variant, dt, gravity, beta_deg)
+        scale = K[0]
+        assert U.max() > 0.1, "the run should contain contacts"
+        if gravity:
+            # the top wall reflects positions, which is exact for the kinetic energy but not
+            # for the potential energy under gravity: keep away from it
+            assert ymax < ENERGY_HEIGHT
+        fluct = np.max(np.abs(E - E[0])) / scale
+        assert fluct < 1e-4 * (dt / 1e-4) ** 2, f"dt={dt}: energy deviation {fluct:.2e} of K0"
+        dev.append(np.max(np.abs(E - E[0])))
+    ratio = dev[0] / dev[1]
+    assert 2.5 < ratio < 6.5, f"energy fluctuation ratio {ratio:.2f} for dt halved (expect ~4)"
+
+
+# ------------------------------------------------------------------------------------------
+# the frictionless kernel equals the frictional one with mu = 0
+# ------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("gamma_n", [100.0, 10.0])
+def test_frictionless_variant_equals_frictional_kernel_with_mu0(gamma_n):
+    grains = _energy_grains(seed=8)
+    kw = dict(dt=1e-4, gamma_n=gamma_n, base=True, top_wall=True, gravity=True, beta_deg=15.0,
+              length=ENERGY_LENGTH, height=ENERGY_HEIGHT)
+    plain = Engine(make_scene(grains, rotation=False, mu=0.5, **kw))
+    zero = _zero_mu(Engine(make_scene(grains, rotation=True, mu=0.5, **kw)))
+    control = Engine(make_scene(grains, rotation=True, mu=0.5, **kw))
+    assert not plain.rotating and plain.state.omega is None
+    assert_no_initial_contacts(plain)
+    w0 = zero.state.omega.copy()
+    m = plain.state.n_mobile
+    for _ in range(5):
+        for e in (plain, zero, control):
+            e.advance(1000)
+        a, b = plain.state, zero.state
+        for q in ("x", "y", "vx", "vy"):
+            np.testing.assert_allclose(getattr(b, q)[:m], getattr(a, q)[:m], rtol=0, atol=1e-12,
+                                       err_msg=f"{q} at step {plain.step}")
+        np.testing.assert_array_equal(b.image_x, a.image_x)
+        np.testing.assert_array_equal(b.omega, w0)  # no torque without the transverse force
+    # the comparison is not vacuous: friction changes the trajectory
+    assert np.max(np.abs(control.state.vx[:m] - plain.state.vx[:m])) > 1e-3
+    assert np.max(np.abs(control.state.omega[:m] - w0[:m])) > 1e-2

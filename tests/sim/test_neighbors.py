@@ -1,0 +1,113 @@
+"""The cell-list pair list equals the O(n^2) definition, across the periodic edge too."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import small_scene_data
+
+from sim.config import scene_from_dict
+from sim.engine import Engine
+from sim.kernels.neighbors import brute_force_pairs, build_pairs
+
+
+def _as_set(pi, pj, n):
+    return {(int(min(a, b)), int(max(a, b))) for a, b in zip(pi[:n], pj[:n])}
+
+
+def _engine_pairs(eng: Engine):
+    n = int(eng._n_pairs[0])
+    return _as_set(eng._pair_i, eng._pair_j, n)
+
+
+def _brute(eng: Engine):
+    s = eng.state
+    return set(brute_force_pairs(s.x, s.y, s.radius, s.n_mobile, eng.scene.chute.length,
+                                 eng.scene.neighbor.skin))
+
+
+def _contacts(eng: Engine):
+    """Pairs touching now: the list must hold every one of them at every step."""
+    s = eng.state
+    return set(brute_force_pairs(s.x, s.y, s.radius, s.n_mobile, eng.scene.chute.length, 0.0))
+
+
+def test_list_between_rebuilds_holds_every_contact_in_a_sheared_flow():
+    """The midrange rebuild criterion never lets a contact go unlisted."""
+    eng = Engine(scene_from_dict(small_scene_data(protocol={"beta_deg": 25.0})))
+    eng.advance(1000)
+    eng.tilt()
+    rebuilds = eng.rebuilds
+    for _ in range(60):
+        eng.advance(7)
+        assert _contacts(eng) <= _engine_pairs(eng)
+    assert eng.rebuilds > rebuilds  # the list was rebuilt along the way
+
+
+@pytest.mark.parametrize("length", [20.0, 23.7])  # an awkward length: cells do not divide it
+def test_pair_list_equals_brute_force_after_flow(length):
+    eng = Engine(scene_from_dict(small_scene_data(chute={"length": length})))
+    eng.advance(1500)
+    eng.tilt()
+    eng.advance(700)
+    eng._rebuild()
+    pairs = _engine_pairs(eng)
+    assert pairs == _brute(eng)
+    # the periodic edge is really exercised: some pairs straddle it
+    s = eng.state
+    straddle = [(i, j) for i, j in pairs if abs(s.x[i] - s.x[j]) > length / 2]
+    assert straddle
+
+
+def test_pairs_across_the_periodic_edge_explicit():
+    # two grains 1.1 apart (centres) across x = 0, within the skin; one far away
+    grains = [{"x": 0.1, "y": 5.0, "diameter": 1.0}, {"x": 19.0, "y": 5.0, "diameter": 1.0},
+              {"x": 10.0, "y": 5.0, "diameter": 2.0}]
+    scene = scene_from_dict({"grains": {"explicit": grains},
+                             "chute": {"length": 20.0, "height": 20.0, "base": False},
+                             "protocol": {"gravity": False, "settle_steps": 0}})
+    eng = Engine(scene)
+    assert _engine_pairs(eng) == {(0, 1)} == _brute(eng)
+
+
+def test_overflow_grows_the_buffer_and_resumes_the_same_trajectory():
+    """A pair buffer that overflows inside the kernel is grown and the interrupted step
+    resumes at its rebuild: the trajectory is bit-identical to one that never overflowed."""
+    eng = Engine(scene_from_dict(small_scene_data()))
+    ref = Engine(scene_from_dict(small_scene_data()))
+    eng.advance(1000)
+    ref.advance(1000)
+    n = int(eng._n_pairs[0])
+    eng._pair_i = eng._pair_i[:n].copy()  # full to the brim: the next larger list overflows
+    eng._pair_j = eng._pair_j[:n].copy()
+    for _ in range(40):
+        eng.advance(50)
+        ref.advance(50)
+        if eng._pair_i.size > n:
+            break
+    assert eng._pair_i.size > n, "no overflow happened: the test did not test anything"
+    eng.advance(100)
+    ref.advance(100)
+    np.testing.assert_array_equal(eng.state.x, ref.state.x)
+    np.testing.assert_array_equal(eng.state.vy, ref.state.vy)
+    assert _contacts(eng) <= _engine_pairs(eng)
+
+
+def test_build_pairs_on_random_points_with_many_sizes():
+    rng = np.random.default_rng(5)
+    n = 400
+    period = 17.3
+    x = rng.uniform(0, period, n)
+    y = rng.uniform(-3, 12, n)
+    radius = rng.uniform(0.1, 1.2, n)
+    n_mobile = 350  # the last 50 act as fixed disks: their mutual pairs are not listed
+    skin = 0.25
+    cap = 20000
+    pi, pj = np.zeros(cap, np.int64), np.zeros(cap, np.int64)
+    scratch = [np.zeros(n, np.int64), np.zeros(2000, np.int64), np.zeros(2000, np.int64),
+               np.zeros(n, np.int64)]
+    got = build_pairs(x, y, radius, n_mobile, period, skin, radius.max(), scratch[0],
+                      scratch[1], scratch[2], scratch[3], pi, pj)
+    want = set(brute_force_pairs(x, y, radius, n_mobile, period, skin))
+    assert got == len(want)
+    assert _as_set(pi, pj, got) == want

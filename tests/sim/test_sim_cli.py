@@ -1,0 +1,130 @@
+"""sim-run: presets, overrides, and one-line errors naming the key and the allowed range."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from datasets import open_run
+from sim.cli import main
+from sim.presets import list_presets
+
+SMALL = ["--set", "grains.n_small=60", "--set", "grains.n_large=2", "--set", "chute.length=12",
+         "--set", "chute.height=30", "--set", "protocol.settle_steps=200", "--steps", "200",
+         "--set", "output.interval=100", "--quiet"]
+
+
+def _errors(capsys) -> list[str]:
+    return [line for line in capsys.readouterr().err.splitlines() if line]
+
+
+def test_list_presets(capsys):
+    assert main(["--list-presets"]) == 0
+    out = capsys.readouterr().out
+    for name in ("base", "fig5", "norotation", "single_large", "two_disk", "disk_on_base"):
+        assert name in out
+
+
+def test_every_preset_resolves_to_a_valid_scene(capsys):
+    for name in list_presets():
+        assert main(["--preset", name, "--show-scene"]) == 0, name
+        scene = json.loads(capsys.readouterr().out)
+        assert scene["name"] == name
+
+
+def test_run_writes_a_valid_dataset(tmp_path):
+    out = tmp_path / "runs" / "b17.nc"
+    assert main(["--out", str(out), "--set", "beta=17", "--seed", "5", *SMALL]) == 0
+    ds = open_run(out)
+    assert ds.attrs["param_protocol_beta_deg"] == 17.0 and ds.attrs["seed"] == 5
+    assert ds.attrs["command_line"].startswith("sim-run --out")
+    assert ds.sizes["time"] == 3
+
+
+def test_existing_output_needs_force(tmp_path, capsys):
+    out = tmp_path / "r.nc"
+    assert main(["--out", str(out), *SMALL]) == 0
+    assert main(["--out", str(out), *SMALL]) == 2
+    err = _errors(capsys)
+    assert err == [f"sim-run: error: {out} exists; pass --force to overwrite it, or choose another --out"]
+    assert main(["--out", str(out), "--force", *SMALL]) == 0
+
+
+@pytest.mark.parametrize("args, expected", [
+    (["--set", "contact.gama_n=3"], ['sim-run: error: unknown key "contact.gama_n"; did you mean "contact.gamma_n"?']),
+    (["--set", "contact.gamma_n=-1"], ["sim-run: error: contact.gamma_n = -1.0 is out of range [0, 1e+06]"]),
+    (["--set", "beta=95"], ["sim-run: error: protocol.beta_deg = 95.0 is out of range [-90, 90]"]),
+    (["--set", "protocol.dt=nan"], ["sim-run: error: protocol.dt = nan must be finite"]),
+    (["--set", "grains.n_small=abc"], ["sim-run: error: grains.n_small = 'abc' must be an integer"]),
+    (["--steps", "-5"], ["sim-run: error: protocol.steps = -5 is out of range [0, 1e+12]"]),
+    (["--set", "nonsense"], ['sim-run: error: --set "nonsense" must look like section.key=value (e.g. protocol.beta_deg=17)']),
+    (["--preset", "nope"], ['sim-run: error: unknown preset "nope"; choose one of: ' + ", ".join(list_presets())]),
+])
+def test_bad_input_gives_one_line_per_problem(args, expected, tmp_path, capsys):
+    assert main(["--out", str(tmp_path / "x.nc"), *args]) == 2
+    assert _errors(capsys) == expected
+    assert not (tmp_path / "x.nc").exists() and not (tmp_path / "x.nc.part").exists()
+
+
+def test_several_problems_are_reported_together(tmp_path, capsys):
+    assert main(["--out", str(tmp_path / "x.nc"), "--set", "contact.mu=-1", "--set", "chute.length=0"]) == 2
+    assert _errors(capsys) == ["sim-run: error: contact.mu = -1.0 is out of range [0, 100]",
+                               "sim-run: error: chute.length = 0.0 is out of range [1, 1e+07]"]
+
+
+def test_time_step_too_large_for_the_contact_stiffness(tmp_path, capsys):
+    assert main(["--out", str(tmp_path / "x.nc"), "--set", "protocol.dt=0.02"]) == 2
+    (line,) = _errors(capsys)
+    assert line.startswith("sim-run: error: protocol.dt = 0.02 is too large: it must be at most")
+    assert "gamma" in line or "stiffness" in line
+
+
+def test_overlapping_explicit_grains(tmp_path, capsys):
+    scene = tmp_path / "s.toml"
+    scene.write_text("""
+[chute]
+base = false
+[protocol]
+gravity = false
+settle_steps = 0
+[[grains.explicit]]
+x = 5.0
+y = 5.0
+[[grains.explicit]]
+x = 5.5
+y = 5.0
+""")
+    assert main(["--out", str(tmp_path / "x.nc"), "--scene", str(scene)]) == 2
+    assert _errors(capsys) == ["sim-run: error: grains.explicit[0] and grains.explicit[1] overlap: "
+                               "distance 0.5 < contact distance 1"]
+
+
+def test_malformed_scene_file(tmp_path, capsys):
+    scene = tmp_path / "s.toml"
+    scene.write_text("[protocol\nbeta_deg = 3")
+    assert main(["--out", str(tmp_path / "x.nc"), "--scene", str(scene)]) == 2
+    (line,) = _errors(capsys)
+    assert line.startswith(f"sim-run: error: scene file {scene} is not valid TOML")
+
+
+def test_unwritable_output_is_reported_before_the_run(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    assert main(["--out", str(blocker / "sub" / "x.nc"), *SMALL]) == 2
+    (line,) = _errors(capsys)
+    assert line.startswith("sim-run: error: cannot create the output folder")
+
+
+def test_console_script_runs_two_disks_from_the_command_line(tmp_path):
+    out = tmp_path / "td.nc"
+    res = subprocess.run([sys.executable, "-m", "sim.cli", "--preset", "two_disk", "--out", str(out),
+                          "--quiet"], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    ds = open_run(out).load()
+    assert ds.sizes["grain"] == 2 and ds.sizes["base"] == 0
+    # momentum is conserved through the collision (no gravity, no base)
+    p = (ds.mass * ds.vx).sum("grain")
+    assert float(abs(p - p[0]).max()) < 1e-10
