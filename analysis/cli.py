@@ -110,7 +110,9 @@ def _parser() -> argparse.ArgumentParser:
                     help="run position (0, 1, ...) or run_id when several files are given")
     sp.add_argument("--animate", type=pathlib.Path, default=None, metavar="MOVIE",
                     help="also write an animation (.mp4 with ffmpeg, else .gif)")
-    sp.add_argument("--fps", type=int, default=10)
+    sp.add_argument("--fps", type=int, default=10, help="animation frames per second (10)")
+    sp.add_argument("--frames", type=int, default=None,
+                    help="animate this many evenly spaced records (default all)")
 
     sp = common("summary", "one line per run plus segregation time and climb rate by group "
                            "(Fig. 11)")
@@ -408,7 +410,11 @@ def cmd_snapshot(ds: xr.Dataset, args) -> int:
                "chute_length": frames[0]["L"], "units": "1"})
     text = table(rows, ["time", "grains", "large", "mean_h_large", "top"])
     if args.animate:
-        movie = render.animate(one, args.animate, fps=args.fps)
+        frames = None
+        if args.frames:
+            pick = np.linspace(0, t.size - 1, min(args.frames, t.size)).round().astype(int)
+            frames = t[np.unique(pick)]
+        movie = render.animate(one, args.animate, times=frames, fps=args.fps)
         text += f"\nanimation: {movie}"
     return _finish(fig, res, args, text)
 

@@ -20,6 +20,7 @@ from typing import Any
 from datasets.schema import GRAIN_FIELDS
 
 SIGMA_PER_DIAMETER = 2.0 ** (-1.0 / 6.0)  # MODEL.md: d = 2**(1/6) sigma
+DAMPING_VELOCITIES = ("predicted", "half_step")
 
 
 class ConfigError(ValueError):
@@ -98,6 +99,9 @@ class Protocol:
     dt: float = 1e-3
     settle_steps: int = 20_000   # with vertical gravity, before the tilt
     steps: int = 200_000         # measured steps after the tilt (t = 200)
+    # velocity the damping forces see: "predicted" v(t+dt/2) + dt/2 a(t) (second order), or
+    # "half_step" v(t+dt/2) as the two-part leapfrog has it (first order in damped contacts)
+    damping_velocity: str = "predicted"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -422,6 +426,9 @@ def validate_scene(scene: Scene) -> None:
     _range(p, "grains.d_large", g.d_large, 0.05, 100.0)
     _range(p, "grains.d_small_min", g.d_small_min, 0.05, g.d_small if math.isfinite(g.d_small) else None)
     _range(p, "grains.fill_fraction", g.fill_fraction, 0.01, 0.6)
+    if pr.damping_velocity not in DAMPING_VELOCITIES:
+        p.append(f'protocol.damping_velocity = "{pr.damping_velocity}" must be one of '
+                 f'{", ".join(DAMPING_VELOCITIES)}')
     if g.large_placement not in ("random", "base"):
         p.append(f'grains.large_placement = "{g.large_placement}" must be "random" or "base"')
     if not g.explicit and g.n_small + g.n_large == 0:

@@ -72,6 +72,11 @@ class Engine:
         self._x_ref = np.zeros(self.state.n_mobile)
         self._y_ref = np.zeros(self.state.n_mobile)
         self._disp_range = np.zeros(2)  # half range of displacements since the build
+        # velocities the damping forces see (sim.kernels.integrate); 0 for base disks
+        self._predict = scene.protocol.damping_velocity == "predicted"
+        self._vdx = self.state.vx.copy()
+        self._vdy = self.state.vy.copy()
+        self._wd = self.state.omega.copy() if self.rotating else None
         # layer profile accumulators
         self.n_layers = max(int(math.ceil(ch.height / scene.output.layer_width)), 1)
         self._sum_vx = np.zeros(self.n_layers)
@@ -163,9 +168,9 @@ class Engine:
         common_tail = (o.layer_width, n_layers, o.profile_stride, self.step)
         if self.rotating:
             status, done = advance_frictional(
-                s.x, s.y, s.vx, s.vy, s.omega, s.fx, s.fy, s.torque, s.image_x,
-                self._x_ref, self._y_ref, s.radius, s.inv_mass, s.inv_inertia, s.is_large,
-                s.n_mobile, self._pair_i, self._pair_j, self._n_pairs, self._cell_of,
+                s.x, s.y, s.vx, s.vy, s.omega, self._vdx, self._vdy, self._wd, s.fx, s.fy,
+                s.torque, s.image_x, self._x_ref, self._y_ref, s.radius, s.inv_mass,
+                s.inv_inertia, s.is_large, s.n_mobile, self._predict, self._pair_i, self._pair_j, self._n_pairs, self._cell_of,
                 self._cell_start, self._cell_fill, self._cell_items, self._disp_range,
                 ch.length, ch.height, ch.top_wall, ch.base, c.gamma_n, c.gamma_s, c.mu,
                 self.gx, self.gy, sc.protocol.dt, sc.neighbor.skin, self.max_radius,
@@ -173,8 +178,9 @@ class Engine:
                 self._count_large, self._area, self._profile_steps, n_steps, resume, self._diag)
         else:
             status, done = advance_frictionless(
-                s.x, s.y, s.vx, s.vy, s.fx, s.fy, s.image_x, self._x_ref, self._y_ref,
-                s.radius, s.inv_mass, s.is_large, s.n_mobile, self._pair_i, self._pair_j,
+                s.x, s.y, s.vx, s.vy, self._vdx, self._vdy, s.fx, s.fy, s.image_x, self._x_ref,
+                self._y_ref, s.radius, s.inv_mass, s.is_large, s.n_mobile, self._predict,
+                self._pair_i, self._pair_j,
                 self._n_pairs, self._cell_of, self._cell_start, self._cell_fill,
                 self._cell_items, self._disp_range, ch.length, ch.height, ch.top_wall, ch.base, c.gamma_n,
                 self.gx, self.gy, sc.protocol.dt, sc.neighbor.skin, self.max_radius,

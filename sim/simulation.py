@@ -76,21 +76,30 @@ class Simulation:
         self.writer: RunWriter | None = None
 
     # --- protocol -----------------------------------------------------------------------
-    def run(self) -> Path:
+    def open(self) -> None:
+        """Place the grains and create the dataset with its static part (steps 1 of run)."""
         sc = self.scene
-        pr, o = sc.protocol, sc.output
         eng = self.engine = Engine(sc)
         n_mobile = eng.state.n_mobile
         layout = RunLayout(n_grain=n_mobile, n_layer=eng.n_layers, n_base=eng.base_x.size,
                            rotation=sc.rotating, grain_fields=sc.grain_fields)
-        self.writer = w = RunWriter.create(self.out, layout,
-                                           dataset_attributes(sc, self.command_line),
-                                           overwrite=self.overwrite)
+        self.writer = RunWriter.create(self.out, layout, dataset_attributes(sc, self.command_line),
+                                       overwrite=self.overwrite)
         try:
             self._write_static()
-            total = pr.settle_steps + pr.steps
             self._event("run_start", f"scene '{sc.name}', seed {sc.seed}, {n_mobile} grains, "
                                      f"{eng.base_x.size} base disks")
+        except BaseException as exc:
+            self.writer.close(f"{schema.RUN_STATUS_FAILED_PREFIX}: {type(exc).__name__}: {exc}")
+            raise
+
+    def run(self) -> Path:
+        sc = self.scene
+        pr, o = sc.protocol, sc.output
+        self.open()
+        eng, w = self.engine, self.writer
+        try:
+            total = pr.settle_steps + pr.steps
             if pr.settle_steps:
                 self._event("settle_start", f"{pr.settle_steps} steps with vertical gravity")
                 eng.accumulate_profiles = False
@@ -101,12 +110,7 @@ class Simulation:
                     done += n
                     self._report(eng.step, total)
                 self._event("settle_end", f"settled; surface height {eng.surface_height():.4g}")
-            eng.tilt()
-            eng.accumulate_profiles = True
-            eng.take_profiles()  # start the first interval empty
-            self._event("tilt", f"gravity rotated to beta = {pr.beta_deg:g} deg")
-            self._x_tilt = eng.unwrapped_x().copy()
-            self._rebuilds_seen = eng.rebuilds
+            self.tilt()
             self._record()
             done = 0
             while done < pr.steps:
@@ -119,11 +123,11 @@ class Simulation:
             return w.close(schema.RUN_STATUS_COMPLETED)
         except UnstableRunError as exc:
             self._event("run_end", str(exc))
-            self.final_path = w.close(f"{schema.RUN_STATUS_FAILED_PREFIX}: {exc}")
+            w.close(f"{schema.RUN_STATUS_FAILED_PREFIX}: {exc}")
             raise
         except KeyboardInterrupt:
             self._event("run_end", "interrupted by the user or a signal")
-            self.final_path = w.close(schema.RUN_STATUS_INTERRUPTED)
+            w.close(schema.RUN_STATUS_INTERRUPTED)
             raise
         except BaseException as exc:
             if not w.closed:
@@ -132,6 +136,16 @@ class Simulation:
                 finally:
                     w.close(f"{schema.RUN_STATUS_FAILED_PREFIX}: {type(exc).__name__}: {exc}")
             raise
+
+    def tilt(self) -> None:
+        """Step 3 of the protocol: rotate gravity, start the clock and the distances."""
+        eng = self.engine
+        eng.tilt()
+        eng.accumulate_profiles = True
+        eng.take_profiles()  # start the first interval empty
+        self._event("tilt", f"gravity rotated to beta = {self.scene.protocol.beta_deg:g} deg")
+        self._x_tilt = eng.unwrapped_x().copy()
+        self._rebuilds_seen = eng.rebuilds
 
     # --- helpers ------------------------------------------------------------------------
     def _report(self, step: int, total: int) -> None:

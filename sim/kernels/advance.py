@@ -11,7 +11,8 @@ One step (kick-drift-kick, the two-part leapfrog of Rapaport's book):
   4. f, tau = contact forces at the new positions, with the half-step velocities of 1.
   5. v += dt/2 (f/m + g), omega += dt/2 tau/I
   6. every ``profile_stride`` steps: add the grains to the layer sums
-The damping forces therefore see the half-step velocity v(t + dt/2) (Rapaport's convention).
+The damping forces see the velocity vd set in phase 1: v(t + dt/2) itself, or the second
+order estimate v(t + dt/2) + dt/2 a(t) of v(t + dt) (``predict``; see sim.kernels.integrate).
 Phases 5-6 of one step and phase 1 of the next run in one fused pass over the grains
 (`sim.kernels.integrate`); the arithmetic is the same, operation for operation.
 
@@ -30,8 +31,8 @@ from sim.kernels.status import (DIAG_GRAIN, DIAG_PAIRS_NEEDED, DIAG_REBUILDS, DI
 
 @kernel
 def advance_frictionless(
-        x, y, vx, vy, fx, fy, image_x, x_ref, y_ref, radius, inv_mass, is_large, n_mobile,
-        pair_i, pair_j, n_pairs_io, cell_of, cell_start, cell_fill, cell_items, disp_range,
+        x, y, vx, vy, vdx, vdy, fx, fy, image_x, x_ref, y_ref, radius, inv_mass, is_large,
+        n_mobile, predict, pair_i, pair_j, n_pairs_io, cell_of, cell_start, cell_fill, cell_items, disp_range,
         period, top, use_top, use_base, gamma_n, gx, gy, dt, skin, max_radius, max_step_fraction,
         layer_width, n_layers, profile_stride, step0, sum_vx, count, count_large, area,
         n_profile_steps, n_steps, resume, diag):
@@ -45,7 +46,7 @@ def advance_frictionless(
     if not resume:  # open the first step
         kick_frictionless(vx, vy, fx, fy, inv_mass, n_mobile, gx, gy, half_dt, False, True,
                           False, y, radius, is_large, layer_width, n_layers,
-                          sum_vx, count, count_large, area)
+                          sum_vx, count, count_large, area, predict, vdx, vdy)
         st = drift(x, y, vx, vy, image_x, x_ref, y_ref, radius, n_mobile, period, dt, top,
                    use_top, use_base, max_step_fraction, has_fixed, disp_range, diag)
         if st != OK:
@@ -68,12 +69,12 @@ def advance_frictionless(
             disp_range[1] = 0.0
         fx[:] = 0.0
         fy[:] = 0.0
-        frictionless_forces(x, y, vx, vy, radius, pair_i, pair_j, n_pairs, period, gamma_n, fx, fy)
+        frictionless_forces(x, y, vdx, vdy, radius, pair_i, pair_j, n_pairs, period, gamma_n, fx, fy)
         accumulate = n_layers > 0 and (step0 + s + 1) % profile_stride == 0
         more = s + 1 < n_steps
         kick_frictionless(vx, vy, fx, fy, inv_mass, n_mobile, gx, gy, half_dt, True, more,
                           accumulate, y, radius, is_large, layer_width, n_layers,
-                          sum_vx, count, count_large, area)
+                          sum_vx, count, count_large, area, predict, vdx, vdy)
         if accumulate:
             n_profile_steps[0] += 1
         if not more:
@@ -92,9 +93,8 @@ def advance_frictionless(
 
 @kernel
 def advance_frictional(
-        x, y, vx, vy, omega, fx, fy, torque, image_x, x_ref, y_ref, radius, inv_mass,
-        inv_inertia, is_large, n_mobile,
-        pair_i, pair_j, n_pairs_io, cell_of, cell_start, cell_fill, cell_items, disp_range,
+        x, y, vx, vy, omega, vdx, vdy, wd, fx, fy, torque, image_x, x_ref, y_ref, radius,
+        inv_mass, inv_inertia, is_large, n_mobile, predict, pair_i, pair_j, n_pairs_io, cell_of, cell_start, cell_fill, cell_items, disp_range,
         period, top, use_top, use_base, gamma_n, gamma_s, mu, gx, gy, dt, skin, max_radius,
         max_step_fraction, layer_width, n_layers, profile_stride, step0,
         sum_vx, sum_omega, count, count_large, area, n_profile_steps, n_steps, resume, diag):
@@ -108,7 +108,8 @@ def advance_frictional(
     if not resume:
         kick_frictional(vx, vy, omega, fx, fy, torque, inv_mass, inv_inertia, n_mobile, gx, gy,
                         half_dt, False, True, False, y, radius, is_large, layer_width,
-                        n_layers, sum_vx, sum_omega, count, count_large, area)
+                        n_layers, sum_vx, sum_omega, count, count_large, area, predict,
+                        vdx, vdy, wd)
         st = drift(x, y, vx, vy, image_x, x_ref, y_ref, radius, n_mobile, period, dt, top,
                    use_top, use_base, max_step_fraction, has_fixed, disp_range, diag)
         if st != OK:
@@ -132,13 +133,14 @@ def advance_frictional(
         fx[:] = 0.0
         fy[:] = 0.0
         torque[:] = 0.0
-        frictional_forces(x, y, vx, vy, omega, radius, pair_i, pair_j, n_pairs, period,
+        frictional_forces(x, y, vdx, vdy, wd, radius, pair_i, pair_j, n_pairs, period,
                           gamma_n, gamma_s, mu, fx, fy, torque)
         accumulate = n_layers > 0 and (step0 + s + 1) % profile_stride == 0
         more = s + 1 < n_steps
         kick_frictional(vx, vy, omega, fx, fy, torque, inv_mass, inv_inertia, n_mobile, gx, gy,
                         half_dt, True, more, accumulate, y, radius, is_large, layer_width,
-                        n_layers, sum_vx, sum_omega, count, count_large, area)
+                        n_layers, sum_vx, sum_omega, count, count_large, area, predict,
+                        vdx, vdy, wd)
         if accumulate:
             n_profile_steps[0] += 1
         if not more:

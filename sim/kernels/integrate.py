@@ -3,9 +3,16 @@
 Only the mobile grains (indices < n_mobile) are integrated; base disks never move. Between
 two force evaluations a grain needs the closing half kick of step k, its contribution to
 the layer profiles (full-step velocity), the opening half kick of step k+1, then the drift.
-The kicks and the profile sums are fused into one pass (`kick_*`); the drift is a second
+The kicks, the profile sums and the damping velocities (below) are fused into one pass
+(`kick_*`); the drift is a second
 pass, kept separate because its many rare branches (wrap, wall, checks) slow a fused loop
 down by an order of magnitude (measured: 55 ns against 4 ns a grain).
+
+Damping velocity. The damping forces of step k+1 are evaluated at x(t+dt) but the leapfrog
+only knows v(t+dt/2) there. Using it as is (``protocol.damping_velocity = "half_step"``,
+the two-part leapfrog as Rapaport's book codes it) lags by dt/2 and makes every damped
+contact FIRST order in dt; the default ``"predicted"`` damps with
+v(t+dt/2) + dt/2 a(t), which restores second order at no cost (tests/sim_tests).
 """
 
 import math
@@ -19,9 +26,11 @@ from sim.kernels.status import BELOW_BASE, NONFINITE, OK, TOO_FAST
 @helper
 def kick_frictionless(vx, vy, fx, fy, inv_mass, n_mobile, gx, gy, half_dt, finish, start_next,
                       accumulate, y, radius, is_large, layer_width, n_layers,
-                      sum_vx, count, count_large, area):
+                      sum_vx, count, count_large, area, predict, vdx, vdy):
     """finish: closing half kick; accumulate: add full-step values to the layer sums;
-    start_next: opening half kick of the next step (same f, so the same increment)."""
+    start_next: opening half kick of the next step (same f, so the same increment), and the
+    velocity the next force evaluation damps with, vd: with ``predict`` the estimate
+    v(t + dt) = v(t + dt/2) + dt/2 a(t) (second order), else v(t + dt/2) itself."""
     for i in range(n_mobile):
         ax = half_dt * (fx[i] * inv_mass[i] + gx)
         ay = half_dt * (fy[i] * inv_mass[i] + gy)
@@ -38,12 +47,19 @@ def kick_frictionless(vx, vy, fx, fy, inv_mass, n_mobile, gx, gy, half_dt, finis
         if start_next:
             vx[i] += ax
             vy[i] += ay
+            if predict:
+                vdx[i] = vx[i] + ax
+                vdy[i] = vy[i] + ay
+            else:
+                vdx[i] = vx[i]
+                vdy[i] = vy[i]
 
 
 @helper
 def kick_frictional(vx, vy, omega, fx, fy, torque, inv_mass, inv_inertia, n_mobile, gx, gy,
                     half_dt, finish, start_next, accumulate, y, radius, is_large, layer_width,
-                    n_layers, sum_vx, sum_omega, count, count_large, area):
+                    n_layers, sum_vx, sum_omega, count, count_large, area, predict, vdx, vdy,
+                    wd):
     """As `kick_frictionless`, with the spin kicked alongside the velocity."""
     for i in range(n_mobile):
         ax = half_dt * (fx[i] * inv_mass[i] + gx)
@@ -65,6 +81,14 @@ def kick_frictional(vx, vy, omega, fx, fy, torque, inv_mass, inv_inertia, n_mobi
             vx[i] += ax
             vy[i] += ay
             omega[i] += aw
+            if predict:
+                vdx[i] = vx[i] + ax
+                vdy[i] = vy[i] + ay
+                wd[i] = omega[i] + aw
+            else:
+                vdx[i] = vx[i]
+                vdy[i] = vy[i]
+                wd[i] = omega[i]
 
 
 @helper

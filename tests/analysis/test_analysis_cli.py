@@ -102,7 +102,7 @@ def test_fit(capsys, tmp_path, glob_all):
 def test_snapshot(capsys, tmp_path, exact_run):
     path, run = exact_run
     rc, out, err = _run(capsys, "snapshot", path, "--times", "0", "200", "--out",
-                        tmp_path / "snap.png", "--animate", tmp_path / "movie.gif")
+                        tmp_path / "snap.png", "--animate", tmp_path / "movie.gif", "--frames", "3")
     assert rc == 0, err
     res = xr.open_dataset(tmp_path / "snap.nc")
     np.testing.assert_allclose(res["time"], [0.0, 200.0])

@@ -1,4 +1,4 @@
-"""Self-tests of the ODE reference (no `sim` import): it must be right before it judges the simulator."""
+"""Self-tests of the ODE reference (no `sim` import): it must be right before it judges `sim`."""
 
 from __future__ import annotations
 
@@ -184,7 +184,7 @@ def test_torque_signs_follow_model():
 
 
 def test_disk_sliding_on_fixed_floor_spins_up_in_rolling_sense():
-    """A disk launched along +x on a (nearly flat) fixed disk, gravity on: omega < 0, slip decays."""
+    """A disk launched along +x on a (nearly flat) fixed disk, gravity: omega < 0, slip decays."""
     floor = Disk(0.0, -10.0, diameter=20.0, fixed=True)
     disk = Disk(0.0, 0.505, vx=2.0, diameter=1.0)
     r = simulate([floor, disk], 0.4, gravity=(0.0, -10.0), t_eval=[0.0, 0.1, 0.2, 0.3, 0.4])

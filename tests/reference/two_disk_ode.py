@@ -18,7 +18,7 @@ changes branch, and where `f_r + f_n` or `v_s` changes sign in the Coulomb branc
 letting the integrator step across these switches, every contact carries a frozen *mode*:
 
 * ``VISCOUS``  (F = -gamma_s v_s, valid while gamma_s |v_s| <= mu |f_r + f_n|),
-* ``COULOMB``  (F = -sv * mu * sf * (f_r + f_n) with frozen signs sv = sgn(v_s), sf = sgn(f_r + f_n)),
+* ``COULOMB``  (F = -sv * mu * sf * (f_r + f_n), frozen signs sv = sgn(v_s), sf = sgn(f_r + f_n)),
 * ``NONE``     (no transverse force: rotation off, mu = 0 or gamma_s = 0),
 
 and the contact force is applied (as its analytic continuation) until a terminal event says the
@@ -181,7 +181,7 @@ def lj_pair_energy(r, d_i, d_j):
 
 
 def lj_energy(x, y, d, period_x=None, fixed=None):
-    """Total pair potential, O(N^2); `period_x` for minimum-image in x; fixed-fixed pairs skipped."""
+    """Total pair potential, O(N^2); `period_x`: minimum image in x; fixed-fixed pairs skipped."""
     x = np.asarray(x, float)
     y = np.asarray(y, float)
     d = np.asarray(d, float)
@@ -573,12 +573,12 @@ def simulate(disks, t_end, *, mu=0.5, gamma_n=100.0, gamma_s=100.0, rotation=Tru
                   diameter=dia, samples=samples, log=log, n_rhs=sysm.nrhs)
 
 
-def two_disks(d1, d2, *, speed, b=0.0, gap=0.05, omega1=0.0, omega2=0.0, x1=10.0, y1=5.0,
-              frame="lab"):
+def two_disks(d1, d2, *, speed, b=0.0, gap=0.05, omega1=0.0, omega2=0.0, x1=10.0, y1=5.0):
     """Two disks approaching along x: disk 1 at (x1, y1) with +speed/2, disk 2 ahead with -speed/2.
 
     `b` is the impact parameter (disk 2 is offset by +b in y); the centres start `gap` beyond
-    contact along x (measured as the surface gap for b = 0).  Returns a list of two `Disk`.
+    contact along x (the surface gap for b = 0; negative: already overlapping, in contact at
+    t = 0).  Returns a list of two `Disk`.
     """
     rc = 0.5 * (d1 + d2)
     if abs(b) >= rc:

@@ -41,14 +41,15 @@ FRICTION = dict(mu=0.5, gamma_s=100.0)
 # helpers
 # ------------------------------------------------------------------------------------------
 def make_scene(disks, *, dt, gamma_n, mu=0.5, gamma_s=100.0, rotation=True, base=False,
-               gravity=False, length=LENGTH, height=20.0, top_wall=False, beta_deg=0.0):
+               gravity=False, length=LENGTH, height=20.0, top_wall=False, beta_deg=0.0,
+               damping_velocity="predicted"):
     grains = [dict(x=float(d.x), y=float(d.y), vx=float(d.vx), vy=float(d.vy),
                    omega=float(d.omega), diameter=float(d.diameter)) for d in disks if not d.fixed]
     return scene_from_dict({
         "grains": {"explicit": grains},
         "chute": {"length": length, "height": height, "base": base, "top_wall": top_wall},
         "protocol": {"gravity": gravity, "settle_steps": 0, "dt": dt, "steps": 1000,
-                     "beta_deg": beta_deg},
+                     "beta_deg": beta_deg, "damping_velocity": damping_velocity},
         "contact": {"mu": mu, "gamma_n": gamma_n, "gamma_s": gamma_s, "rotation": rotation},
     })
 
@@ -85,6 +86,13 @@ def observed_orders(errors):
     return np.log2(e[:-1] / e[1:])
 
 
+def range_order(errors, dts):
+    """Order over the whole dt range (first against last): a kink of the force law inside
+    the interval (Coulomb <-> viscous switch) makes pairwise orders scatter around it."""
+    e = np.asarray(errors)
+    return float(np.log(e[0] / e[-1]) / np.log(dts[0] / dts[-1]))
+
+
 def _snap_to_step(t, dt):
     return round(t / dt) * dt
 
@@ -118,7 +126,7 @@ def test_head_on_collision_matches_reference(d2, gamma_n, speed):
     t_end = _snap_to_step(HEAD_ON_GAP / speed + 1.5, max(HEAD_ON_DTS))
     ref = simulate(disks, t_end, gamma_n=gamma_n, **FRICTION)
     assert ref.log[0][1] == "onset"
-    separated = any(e[1] == "separate" for e in ref.log)
+    separated = any(e[1].startswith("separate") for e in ref.log)
     e_ref = (ref.vx[1] - ref.vx[0]) / speed  # restitution measured at t_end
     rc = 0.5 * (d1 + d2)
     for dt in HEAD_ON_DTS:
@@ -158,12 +166,14 @@ IN_CONTACT = -1e-12  # start just inside the contact distance: the contact is on
 T_MID = 0.05         # the contacts below are all still on at this time (checked)
 
 
-def _errors_against_reference(disks, t_end, params, quantities=("vx", "vy", "omega")):
+def _errors_against_reference(disks, t_end, params, quantities=("vx", "vy", "omega"),
+                              damping_velocity="predicted"):
     ref = simulate(disks, t_end, **params)
-    assert not any(e[1] in ("separate", "onset") for e in ref.log), ref.log
+    assert not any(e[1].rstrip("*") in ("separate", "onset") for e in ref.log), ref.log
     errs = []
     for dt in ORDER_DTS:
-        got = sim_arrays(run_sim(disks, t_end, dt=dt, **params))
+        got = sim_arrays(run_sim(disks, t_end, dt=dt, damping_velocity=damping_velocity,
+                                 **params))
         errs.append(max(np.max(np.abs(got[q] - getattr(ref, q))) for q in quantities))
     return np.array(errs), ref
 
@@ -200,14 +210,25 @@ def test_contact_is_second_order(params, b, omega1, speed):
     """Leapfrog (kick-drift-kick) is second order: the error falls ~4x per halving of dt.
 
     Fails when velocity-dependent forces (damping, viscous transverse force) are evaluated
-    with the half-step velocity v(t - dt/2) instead of v(t): that lag is a first-order error.
+    with the half-step velocity v(t + dt/2) instead of an estimate of v(t + dt): that lag is
+    a first-order error (the default protocol.damping_velocity = "predicted" removes it).
     """
     disks = two_disks(1.0, 2.0, speed=speed, b=b, gap=IN_CONTACT, omega1=omega1)
     errs, ref = _errors_against_reference(disks, T_MID, params)
-    p = observed_orders(errs)
-    assert np.all((p > 1.7) & (p < 2.4)), (
-        f"observed orders {np.round(p, 3)} (errors {errs} at dt {ORDER_DTS}); expected ~2; "
-        f"reference events {[e[1] for e in ref.log]}")
+    p = range_order(errs, ORDER_DTS)
+    assert 1.7 < p < 2.4, (
+        f"observed order {p:.3f} (pairwise {np.round(observed_orders(errs), 3)}, errors {errs} "
+        f"at dt {ORDER_DTS}); expected ~2; reference events {[e[1] for e in ref.log]}")
+
+
+def test_half_step_damping_velocity_is_first_order():
+    """The literal two-part leapfrog (damping with v(t + dt/2)) converges at first order in a
+    damped contact: the finding that made "predicted" the default."""
+    disks = two_disks(1.0, 2.0, speed=1.0, b=0.0, gap=IN_CONTACT, omega1=0.0)
+    params = dict(gamma_n=10.0, mu=0.5, gamma_s=100.0)
+    errs, _ = _errors_against_reference(disks, T_MID, params, damping_velocity="half_step")
+    p = range_order(errs, ORDER_DTS)
+    assert 0.8 < p < 1.2, f"observed order {p:.3f}, errors {errs}"
 
 
 @pytest.mark.parametrize("gamma_n", [30.0, 100.0])

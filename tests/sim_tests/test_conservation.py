@@ -41,14 +41,17 @@ def make_scene(grains, *, dt, gamma_n, mu=0.5, gamma_s=100.0, rotation=True, bas
 
 
 def grid_grains(n_cols, n_rows, *, length, y0, dy, seed, speed=1.0, spin=0.0, jitter=0.05,
-                large_every=7):
-    """Disks on a jittered grid, every `large_every`-th of diameter 2, random velocities."""
+                large_every=7, x_span=None):
+    """Disks on a jittered grid, every `large_every`-th of diameter 2, random velocities.
+
+    The columns are spread over [0, x_span) (default: the whole period `length`)."""
     rng = np.random.default_rng(seed)
+    span = length if x_span is None else x_span
     out = []
     for k in range(n_cols * n_rows):
         i, j = k % n_cols, k // n_cols
         d = 2.0 if k % large_every == 3 else 1.0
-        out.append(dict(x=(i + 0.5) * length / n_cols + jitter * rng.uniform(-1, 1),
+        out.append(dict(x=(i + 0.5) * span / n_cols + jitter * rng.uniform(-1, 1),
                         y=y0 + dy * j + jitter * rng.uniform(-1, 1),
                         vx=speed * rng.normal(), vy=speed * rng.normal(),
                         omega=spin * rng.normal(), diameter=d))
@@ -107,20 +110,29 @@ def _pairs_consistent_with_unwrapped(eng):
         assert np.allclose(du[touching], dmin[touching]), "a contact spans a periodic image"
 
 
+# A cluster in the left part of a long period: grains of the left column leave through x = 0
+# (negative unwrapped x) into the empty right part, so the boundary is crossed but no contact
+# spans a periodic image (then orbital angular momentum with unwrapped x would not balance).
+FREE_LENGTH, FREE_SPAN = 30.0, 12.0
+
+
+def _free_cluster(seed, speed, spin, large_every=3, n_rows=4):
+    grains = grid_grains(4, n_rows, length=FREE_LENGTH, x_span=FREE_SPAN, y0=2.0, dy=2.6,
+                         seed=seed, speed=speed, spin=spin, large_every=large_every)
+    for k in range(0, len(grains), 4):  # the left column leaves through x = 0
+        grains[k]["vx"] = -abs(grains[k]["vx"]) - 1.5
+    return grains
+
+
 @pytest.mark.parametrize("gamma_n,mu,gamma_s", [(100.0, 0.5, 100.0), (10.0, 0.5, 100.0),
                                                 (0.0, 0.3, 20.0)])
 def test_momentum_and_angular_momentum_conserved_in_free_collisions(gamma_n, mu, gamma_s):
-    L = 12.0
-    grains = grid_grains(4, 4, length=L, y0=2.0, dy=2.6, seed=11, speed=1.5, spin=1.0,
-                         large_every=3)
-    # make sure some grains cross the periodic boundary
-    grains[0]["vx"], grains[4]["vx"] = -2.0, -2.0
-    grains[3]["vx"] = 2.0
+    grains = _free_cluster(seed=11, speed=1.5, spin=1.0)
     eng = Engine(make_scene(grains, dt=1e-4, gamma_n=gamma_n, mu=mu, gamma_s=gamma_s,
-                            length=L))
+                            length=FREE_LENGTH))
     assert eng.rotating
     assert_no_initial_contacts(eng)
-    origin = (0.5 * L, 6.0)
+    origin = (0.5 * FREE_SPAN, 6.0)
     P0, P_scale, L0, L_scale = _momenta(eng, origin)
     w0 = eng.state.omega[: eng.state.n_mobile].copy()
     worst_P = worst_L = 0.0
@@ -138,14 +150,15 @@ def test_momentum_and_angular_momentum_conserved_in_free_collisions(gamma_n, mu,
 
 
 def test_angular_momentum_about_any_fixed_point():
-    """Same run, several reference points: conservation about all of them (P is conserved too)."""
-    L = 12.0
-    grains = grid_grains(4, 3, length=L, y0=2.0, dy=2.6, seed=5, speed=2.0, spin=2.0)
-    eng = Engine(make_scene(grains, dt=5e-5, gamma_n=30.0, length=L))
+    """Another run, several reference points: conserved about all of them."""
+    grains = _free_cluster(seed=7, speed=2.0, spin=2.0, large_every=5, n_rows=3)
+    eng = Engine(make_scene(grains, dt=5e-5, gamma_n=30.0, length=FREE_LENGTH))
     origins = [(0.0, 0.0), (-40.0, 17.0), (6.0, 6.0)]
     before = [_momenta(eng, o) for o in origins]
-    eng.advance(10000)
+    w0 = eng.state.omega[: eng.state.n_mobile].copy()
+    eng.advance(20000)
     _pairs_consistent_with_unwrapped(eng)
+    assert np.max(np.abs(eng.state.omega[: eng.state.n_mobile] - w0)) > 0.1
     for o, (P0, _, L0, Ls) in zip(origins, before):
         _, _, Lt, _ = _momenta(eng, o)
         assert abs(Lt - L0) < 1e-10 * Ls, (o, Lt - L0)
@@ -157,7 +170,7 @@ def test_angular_momentum_about_any_fixed_point():
 ENERGY_LENGTH, ENERGY_HEIGHT, G = 20.0, 12.0, 10.0
 
 
-def _energy_grains(seed=3):
+def _energy_grains(seed):
     return grid_grains(10, 3, length=ENERGY_LENGTH, y0=1.6, dy=2.2, seed=seed, speed=1.0,
                        spin=1.0)
 
@@ -189,9 +202,9 @@ def _total_energy(eng, gravity, beta_deg):
     return K + U + Ug, K, U
 
 
-def _energy_series(variant, dt, gravity, beta_deg, t_end=1.0, n_samples=100):
+def _energy_series(variant, dt, gravity, beta_deg, seed, t_end=1.0, n_samples=100):
     rotation = variant != "rotation-off"
-    eng = Engine(make_scene(_energy_grains(), dt=dt, gamma_n=0.0,
+    eng = Engine(make_scene(_energy_grains(seed), dt=dt, gamma_n=0.0,
                             mu=0.5 if variant == "frictional-kernel-mu0" else 0.0,
                             rotation=rotation, base=True, top_wall=True, gravity=gravity,
                             beta_deg=beta_deg, length=ENERGY_LENGTH, height=ENERGY_HEIGHT))
@@ -222,25 +235,34 @@ ENERGY_CASES = [
     pytest.param("mu0", True, 0.0, id="mu0-gravity"),
     pytest.param("frictional-kernel-mu0", True, 20.0, id="frictional-kernel-mu0-tilted"),
 ]
+ENERGY_SEEDS = (3, 4, 5, 6)  # the dt^2 law is checked on the sum over a few configurations:
+                             # one run's largest deviation depends on where the contacts fall
+                             # within the steps (single-run ratios spread over ~2.8 to 6.5)
 
 
 @pytest.mark.parametrize("variant,gravity,beta_deg", ENERGY_CASES)
 def test_energy_conserved_without_damping(variant, gravity, beta_deg):
+    """30 disks, base and top wall, t = 1: max |E - E0| stays below 3e-5 of the largest kinetic
+    energy at dt = 1e-4 (measured: 1.4e-7 without gravity, 4.4e-6 with it) and scales as dt^2
+    (measured ratio for dt halved: 3.96 to 4.24)."""
     dts = (1e-4, 5e-5)
-    dev = []
-    for dt in dts:
-        E, K, U, ymax, eng = _energy_series(variant, dt, gravity, beta_deg)
-        scale = K[0]
-        assert U.max() > 0.1, "the run should contain contacts"
-        if gravity:
-            # the top wall reflects positions, which is exact for the kinetic energy but not
-            # for the potential energy under gravity: keep away from it
-            assert ymax < ENERGY_HEIGHT
-        fluct = np.max(np.abs(E - E[0])) / scale
-        assert fluct < 1e-4 * (dt / 1e-4) ** 2, f"dt={dt}: energy deviation {fluct:.2e} of K0"
-        dev.append(np.max(np.abs(E - E[0])))
+    dev = np.zeros(len(dts))
+    for seed in ENERGY_SEEDS:
+        for k, dt in enumerate(dts):
+            E, K, U, ymax, eng = _energy_series(variant, dt, gravity, beta_deg, seed)
+            assert U.max() > 0.1, "the run should contain contacts"
+            if gravity:
+                # the top wall reflects positions, which is exact for the kinetic energy but
+                # not for the potential energy under gravity: keep away from it
+                assert ymax < ENERGY_HEIGHT
+            # relative to the largest kinetic energy of the run (the energy that passes
+            # through the contacts; under gravity grains fall ~6 d onto the base)
+            fluct = np.max(np.abs(E - E[0])) / K.max()
+            assert fluct < 3e-5 * (dt / 1e-4) ** 2, (
+                f"seed {seed} dt={dt}: energy deviation {fluct:.2e} of max K")
+            dev[k] += fluct
     ratio = dev[0] / dev[1]
-    assert 2.5 < ratio < 6.5, f"energy fluctuation ratio {ratio:.2f} for dt halved (expect ~4)"
+    assert 3.0 < ratio < 5.5, f"energy fluctuation ratio {ratio:.2f} for dt halved (expect ~4)"
 
 
 # ------------------------------------------------------------------------------------------
