@@ -174,7 +174,11 @@ def group_values(ds: xr.Dataset | xr.DataArray, by: str) -> np.ndarray:
         along = [n for n, c in ds.coords.items() if c.dims == (RUN,) and n != RUN]
         raise AnalysisError(f"cannot group by {by!r}: not a run coordinate "
                             f"(available: {', '.join(along) or 'none'})")
-    return np.unique(ds[by].to_numpy())
+    values = ds[by].to_numpy()
+    if values.dtype.kind == "f" and np.isnan(values).any():
+        raise AnalysisError(f"cannot group by {by!r}: {int(np.isnan(values).sum())} of "
+                            f"{values.size} runs do not record it")
+    return np.unique(values)
 
 
 def apply_by(ds: xr.Dataset, by: str | None, func: Callable[[xr.Dataset], xr.Dataset]

@@ -273,7 +273,7 @@ def power_law(ds: xr.Dataset, *, stat: str = "mean", relative: bool = True,
                          kwargs={"method": method}, **kw)
     per = per.assign_coords(param=list(POWER_PARAMS))
     per_run = xr.Dataset({p: per.sel(param=p, drop=True) for p in POWER_PARAMS})
-    per_run["b_z"] = (per_run["b"] - 0.5) / per_run["b_se"]
+    per_run["b_z"] = (per_run["b"] - 0.5) / per_run["b_se"].where(per_run["b_se"] > 0)
     per_run = per_run.assign(t_end=pts["t_end"], x_end=pts["x_end"],
                              completed=pts["completed"])
     pts = pts.assign(x=pts["x"].fillna(0.0), h=pts["h"].fillna(0.0))  # masked by `use`
@@ -285,7 +285,8 @@ def power_law(ds: xr.Dataset, *, stat: str = "mean", relative: bool = True,
         res = res.assign_coords(param=list(POWER_PARAMS))
         out = xr.Dataset({f"{p[:-3]}_pooled_se" if p.endswith("_se") else f"{p}_pooled":
                           res.sel(param=p, drop=True) for p in POWER_PARAMS[:4]})
-        out["b_pooled_z"] = (out["b_pooled"] - 0.5) / out["b_pooled_se"]
+        out["b_pooled_z"] = (out["b_pooled"] - 0.5) / out["b_pooled_se"].where(
+            out["b_pooled_se"] > 0)
         out["n_runs"] = xr.DataArray(sub.sizes[RUN])
         return out
 

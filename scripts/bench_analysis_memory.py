@@ -6,7 +6,8 @@ per-grain field x, y, vx, vy, omega) through `datasets.writer.RunWriter`
 is then measured in a fresh process: open with `analysis.open_runs`, compute the
 layer-averaged velocity profile with errors over runs, report the growth of peak RSS
 (`resource.getrusage`) and the traced allocation peak (`tracemalloc`), after a one-file
-warm-up so that first-use library costs are not counted. If the per-grain arrays were read,
+warm-up so that first-use library costs are not counted (the open is timed before
+tracemalloc starts; tracing slows Python several-fold). If the per-grain arrays were read,
 the first column would exceed the second by about their size; a last row loads ``x`` of every
 run to show what reading them costs.
 
@@ -67,20 +68,19 @@ def _measure(paths: list[str], control: bool) -> dict:
     analysis.velocity_profile(warm).compute()
     warm.close()
     out = {"base_rss": _peak_rss_mb()}
-    tracemalloc.start()
     t0 = time.perf_counter()
     ds = analysis.open_runs(paths)
     out["t_open"] = time.perf_counter() - t0
-    out["traced_open"] = tracemalloc.get_traced_memory()[1] / MB
     out["rss_open"] = _peak_rss_mb()
+    # tracemalloc slows Python several-fold: on only after the timed open.
+    tracemalloc.start()
     fields = [v for v in GRAIN_FIELDS if v in ds]
     out["grain_mb"] = sum(ds[v].nbytes for v in fields) / MB
     out["layer_mb"] = sum(ds[v].nbytes for v in ("vx_layer", "count_layer", "profile_steps")
                           ) / MB
-    tracemalloc.reset_peak()
     t0 = time.perf_counter()
     prof = analysis.velocity_profile(ds, t_min=0.25 * float(ds.time[-1])).compute()
-    out["t_prof"] = time.perf_counter() - t0
+    out["t_prof"] = time.perf_counter() - t0  # includes tracemalloc's overhead
     out["traced_prof"] = tracemalloc.get_traced_memory()[1] / MB
     out["rss_prof"] = _peak_rss_mb()
     out["error_method"] = prof.attrs["error_method"]
@@ -139,14 +139,13 @@ def main(argv=None) -> int:
          n["rss_prof"] - n["base_rss"]),
         ("  per run file", (g["rss_prof"] - g["base_rss"]) / args.runs,
          (n["rss_prof"] - n["base_rss"]) / args.runs),
-        ("traced allocation peak: open_runs", g["traced_open"], n["traced_open"]),
         ("traced allocation peak: profile", g["traced_prof"], n["traced_prof"]),
     ]
     print(f"\n{args.runs} runs x 2020 grains x {args.records} records x {args.layers} layers "
           f"(writing both sets: {t_write:.0f} s)")
     print(f"open_runs: {g['t_open']:.2f} s with grain fields, {n['t_open']:.2f} s without "
           f"({10 * g['t_open'] / args.runs:.2f} / {10 * n['t_open'] / args.runs:.2f} s per 10 "
-          f"files); profile compute {g['t_prof']:.2f} / {n['t_prof']:.2f} s\n")
+          f"files); profile compute (under tracemalloc) {g['t_prof']:.2f} / {n['t_prof']:.2f} s\n")
     w = max(len(r[0]) for r in rows)
     print(f"{'MB':<{w}}  {'with grain':>11}  {'no grain':>9}  {'difference':>10}")
     print(f"{'-' * w}  {'-' * 11}  {'-' * 9}  {'-' * 10}")

@@ -51,14 +51,13 @@ class Case:
 
     def forces(self):
         e, s, c = self.engine, self.engine.state, self.scene.contact
-        L = self.scene.chute.length
+        p, n = e._pair_arrays, e._n_pairs[0]
         if e.rotating:
-            contact_forces_frictional(s.x, s.y, s.vx, s.vy, s.omega, s.radius, e._pair_i,
-                                      e._pair_j, e._n_pairs[0], L, c.gamma_n, c.gamma_s, c.mu,
-                                      s.fx, s.fy, s.torque)
+            contact_forces_frictional(s.x, s.y, s.vx, s.vy, s.omega, p[0], p[1], n, *p[2:],
+                                      c.gamma_n, c.gamma_s, c.mu, s.fx, s.fy, s.torque)
         else:
-            contact_forces_frictionless(s.x, s.y, s.vx, s.vy, s.radius, e._pair_i, e._pair_j,
-                                        e._n_pairs[0], L, c.gamma_n, s.fx, s.fy)
+            contact_forces_frictionless(s.x, s.y, s.vx, s.vy, p[0], p[1], n, *p[2:5], c.gamma_n,
+                                        s.fx, s.fy)
 
     def record_time(self, repeats=3):
         """Median time of one record (observables, append, sync); one step between them."""
@@ -70,9 +69,9 @@ class Case:
 
     def build(self):
         e, s = self.engine, self.engine.state
-        build_pairs(s.x, s.y, s.radius, s.n_mobile, self.scene.chute.length,
+        build_pairs(s.x, s.y, s.image_x, s.radius, s.n_mobile, self.scene.chute.length,
                     self.scene.neighbor.skin, e.max_radius, e._cell_of, e._cell_start,
-                    e._cell_fill, e._cell_items, e._pair_i, e._pair_j)
+                    e._cell_fill, e._cell_items, *e._pair_arrays)
 
 
 def main(argv=None):

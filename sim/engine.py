@@ -66,8 +66,7 @@ class Engine:
         self._cell_items = np.zeros(n, np.int64)
         self._cell_start = np.zeros(rows * n_cols + 1, np.int64)
         self._cell_fill = np.zeros(rows * n_cols + 1, np.int64)
-        self._pair_i = np.zeros(4 * n + 64, np.int64)
-        self._pair_j = np.zeros(4 * n + 64, np.int64)
+        self._grow_pairs(4 * n)
         self._n_pairs = np.zeros(1, np.int64)
         self._x_ref = np.zeros(self.state.n_mobile)
         self._y_ref = np.zeros(self.state.n_mobile)
@@ -112,10 +111,10 @@ class Engine:
     def _rebuild(self) -> None:
         s = self.state
         while True:
-            n = build_pairs(s.x, s.y, s.radius, s.n_mobile, self.scene.chute.length,
+            n = build_pairs(s.x, s.y, s.image_x, s.radius, s.n_mobile, self.scene.chute.length,
                             self.scene.neighbor.skin, self.max_radius, self._cell_of,
                             self._cell_start, self._cell_fill, self._cell_items,
-                            self._pair_i, self._pair_j)
+                            *self._pair_arrays)
             if n <= self._pair_i.size:
                 break
             self._grow_pairs(n)
@@ -130,18 +129,25 @@ class Engine:
         cap = int(needed * 1.5) + 64
         self._pair_i = np.zeros(cap, np.int64)
         self._pair_j = np.zeros(cap, np.int64)
+        # per-pair constants of the force loop (see sim.kernels.forces)
+        self._pair_shift, self._pair_rc2, self._pair_sig2, self._pair_frac = (
+            np.zeros(cap) for _ in range(4))
+
+    @property
+    def _pair_arrays(self):
+        return (self._pair_i, self._pair_j, self._pair_shift, self._pair_rc2, self._pair_sig2,
+                self._pair_frac)
 
     def _evaluate_forces(self) -> None:
         s, c = self.state, self.scene.contact
         args = (s.x, s.y, s.vx, s.vy)
+        p = self._pair_arrays
+        n = self._n_pairs[0]
         if self.rotating:
-            contact_forces_frictional(*args, s.omega, s.radius, self._pair_i, self._pair_j,
-                                      self._n_pairs[0], self.scene.chute.length, c.gamma_n,
+            contact_forces_frictional(*args, s.omega, p[0], p[1], n, *p[2:], c.gamma_n,
                                       c.gamma_s, c.mu, s.fx, s.fy, s.torque)
         else:
-            contact_forces_frictionless(*args, s.radius, self._pair_i, self._pair_j,
-                                        self._n_pairs[0], self.scene.chute.length, c.gamma_n,
-                                        s.fx, s.fy)
+            contact_forces_frictionless(*args, p[0], p[1], n, *p[2:5], c.gamma_n, s.fx, s.fy)
 
     def advance(self, n_steps: int) -> None:
         """Advance ``n_steps`` steps; raises UnstableRunError at the first bad step."""
@@ -170,7 +176,8 @@ class Engine:
             status, done = advance_frictional(
                 s.x, s.y, s.vx, s.vy, s.omega, self._vdx, self._vdy, self._wd, s.fx, s.fy,
                 s.torque, s.image_x, self._x_ref, self._y_ref, s.radius, s.inv_mass,
-                s.inv_inertia, s.is_large, s.n_mobile, self._predict, self._pair_i, self._pair_j, self._n_pairs, self._cell_of,
+                s.inv_inertia, s.is_large, s.n_mobile, self._predict, *self._pair_arrays,
+                self._n_pairs, self._cell_of,
                 self._cell_start, self._cell_fill, self._cell_items, self._disp_range,
                 ch.length, ch.height, ch.top_wall, ch.base, c.gamma_n, c.gamma_s, c.mu,
                 self.gx, self.gy, sc.protocol.dt, sc.neighbor.skin, self.max_radius,
@@ -180,8 +187,7 @@ class Engine:
             status, done = advance_frictionless(
                 s.x, s.y, s.vx, s.vy, self._vdx, self._vdy, s.fx, s.fy, s.image_x, self._x_ref,
                 self._y_ref, s.radius, s.inv_mass, s.is_large, s.n_mobile, self._predict,
-                self._pair_i, self._pair_j,
-                self._n_pairs, self._cell_of, self._cell_start, self._cell_fill,
+                *self._pair_arrays, self._n_pairs, self._cell_of, self._cell_start, self._cell_fill,
                 self._cell_items, self._disp_range, ch.length, ch.height, ch.top_wall, ch.base, c.gamma_n,
                 self.gx, self.gy, sc.protocol.dt, sc.neighbor.skin, self.max_radius,
                 MAX_STEP_FRACTION, *common_tail, self._sum_vx, self._count, self._count_large,

@@ -6,8 +6,8 @@ of those arrays or arithmetic).
 
 One step (kick-drift-kick, the two-part leapfrog of Rapaport's book):
   1. v += dt/2 (f/m + g), omega += dt/2 tau/I        (f, tau from the previous step)
-  2. x += dt v; wrap x, reflect at the top wall, check the grain is physical
-  3. rebuild the pair list if the displacements since the last build require it
+  2. x += dt v; reflect at the top wall, check the grain is physical
+  3. rebuild the pair list (and wrap x) if the displacements since the last build require it
   4. f, tau = contact forces at the new positions, with the half-step velocities of 1.
   5. v += dt/2 (f/m + g), omega += dt/2 tau/I
   6. every ``profile_stride`` steps: add the grains to the layer sums
@@ -32,7 +32,8 @@ from sim.kernels.status import (DIAG_GRAIN, DIAG_PAIRS_NEEDED, DIAG_REBUILDS, DI
 @kernel
 def advance_frictionless(
         x, y, vx, vy, vdx, vdy, fx, fy, image_x, x_ref, y_ref, radius, inv_mass, is_large,
-        n_mobile, predict, pair_i, pair_j, n_pairs_io, cell_of, cell_start, cell_fill, cell_items, disp_range,
+        n_mobile, predict, pair_i, pair_j, pair_shift, pair_rc2, pair_sig2, pair_frac, n_pairs_io,
+        cell_of, cell_start, cell_fill, cell_items, disp_range,
         period, top, use_top, use_base, gamma_n, gx, gy, dt, skin, max_radius, max_step_fraction,
         layer_width, n_layers, profile_stride, step0, sum_vx, count, count_large, area,
         n_profile_steps, n_steps, resume, diag):
@@ -55,8 +56,9 @@ def advance_frictionless(
             return st, 0
     for s in range(n_steps):
         if resume and s == 0 or disp_range[0] ** 2 + disp_range[1] ** 2 > limit2:
-            n_pairs = build_pairs(x, y, radius, n_mobile, period, skin, max_radius,
-                                  cell_of, cell_start, cell_fill, cell_items, pair_i, pair_j)
+            n_pairs = build_pairs(x, y, image_x, radius, n_mobile, period, skin, max_radius,
+                                  cell_of, cell_start, cell_fill, cell_items, pair_i, pair_j,
+                                  pair_shift, pair_rc2, pair_sig2, pair_frac)
             diag[DIAG_REBUILDS] += 1
             if n_pairs > pair_i.size:
                 diag[DIAG_STATUS] = PAIR_OVERFLOW
@@ -69,7 +71,8 @@ def advance_frictionless(
             disp_range[1] = 0.0
         fx[:] = 0.0
         fy[:] = 0.0
-        frictionless_forces(x, y, vdx, vdy, radius, pair_i, pair_j, n_pairs, period, gamma_n, fx, fy)
+        frictionless_forces(x, y, vdx, vdy, pair_i, pair_j, n_pairs, pair_shift, pair_rc2,
+                            pair_sig2, gamma_n, fx, fy)
         accumulate = n_layers > 0 and (step0 + s + 1) % profile_stride == 0
         more = s + 1 < n_steps
         kick_frictionless(vx, vy, fx, fy, inv_mass, n_mobile, gx, gy, half_dt, True, more,
@@ -94,7 +97,8 @@ def advance_frictionless(
 @kernel
 def advance_frictional(
         x, y, vx, vy, omega, vdx, vdy, wd, fx, fy, torque, image_x, x_ref, y_ref, radius,
-        inv_mass, inv_inertia, is_large, n_mobile, predict, pair_i, pair_j, n_pairs_io, cell_of, cell_start, cell_fill, cell_items, disp_range,
+        inv_mass, inv_inertia, is_large, n_mobile, predict, pair_i, pair_j, pair_shift, pair_rc2,
+        pair_sig2, pair_frac, n_pairs_io, cell_of, cell_start, cell_fill, cell_items, disp_range,
         period, top, use_top, use_base, gamma_n, gamma_s, mu, gx, gy, dt, skin, max_radius,
         max_step_fraction, layer_width, n_layers, profile_stride, step0,
         sum_vx, sum_omega, count, count_large, area, n_profile_steps, n_steps, resume, diag):
@@ -118,8 +122,9 @@ def advance_frictional(
             return st, 0
     for s in range(n_steps):
         if resume and s == 0 or disp_range[0] ** 2 + disp_range[1] ** 2 > limit2:
-            n_pairs = build_pairs(x, y, radius, n_mobile, period, skin, max_radius,
-                                  cell_of, cell_start, cell_fill, cell_items, pair_i, pair_j)
+            n_pairs = build_pairs(x, y, image_x, radius, n_mobile, period, skin, max_radius,
+                                  cell_of, cell_start, cell_fill, cell_items, pair_i, pair_j,
+                                  pair_shift, pair_rc2, pair_sig2, pair_frac)
             diag[DIAG_REBUILDS] += 1
             if n_pairs > pair_i.size:
                 diag[DIAG_STATUS] = PAIR_OVERFLOW
@@ -133,8 +138,8 @@ def advance_frictional(
         fx[:] = 0.0
         fy[:] = 0.0
         torque[:] = 0.0
-        frictional_forces(x, y, vdx, vdy, wd, radius, pair_i, pair_j, n_pairs, period,
-                          gamma_n, gamma_s, mu, fx, fy, torque)
+        frictional_forces(x, y, vdx, vdy, wd, pair_i, pair_j, n_pairs, pair_shift, pair_rc2,
+                          pair_sig2, pair_frac, gamma_n, gamma_s, mu, fx, fy, torque)
         accumulate = n_layers > 0 and (step0 + s + 1) % profile_stride == 0
         more = s + 1 < n_steps
         kick_frictional(vx, vy, omega, fx, fy, torque, inv_mass, inv_inertia, n_mobile, gx, gy,

@@ -5,8 +5,11 @@ two force evaluations a grain needs the closing half kick of step k, its contrib
 the layer profiles (full-step velocity), the opening half kick of step k+1, then the drift.
 The kicks, the profile sums and the damping velocities (below) are fused into one pass
 (`kick_*`); the drift is a second
-pass, kept separate because its many rare branches (wrap, wall, checks) slow a fused loop
-down by an order of magnitude (measured: 55 ns against 4 ns a grain).
+pass, kept separate because its rare branches (wall, checks) slow a fused loop down by an
+order of magnitude (measured: 55 ns against 4 ns a grain). The drift does not wrap x into
+the periodic box: the pair list stores each pair's periodic shift, so x stays continuous
+until the next neighbour build wraps it (x + image_x * period is the unwrapped position
+at all times).
 
 Damping velocity. The damping forces of step k+1 are evaluated at x(t+dt) but the leapfrog
 only knows v(t+dt/2) there. Using it as is (``protocol.damping_velocity = "half_step"``,
@@ -94,7 +97,7 @@ def kick_frictional(vx, vy, omega, fx, fy, torque, inv_mass, inv_inertia, n_mobi
 @helper
 def drift(x, y, vx, vy, image_x, x_ref, y_ref, radius, n_mobile, period, dt, top, use_top,
           use_base, max_step_fraction, has_fixed, disp_range, diag):
-    """x += dt v with the boundaries; returns a status bit (OK when all is well).
+    """x += dt v with the top wall and the checks; returns a status bit (OK when all is well).
 
     Also stores in disp_range the half range (x, y) of the displacements since the last
     neighbour build, fixed base disks (displacement 0) included when has_fixed.
@@ -118,17 +121,6 @@ def drift(x, y, vx, vy, image_x, x_ref, y_ref, radius, n_mobile, period, dt, top
         if sx * sx + sy * sy > lim * lim and status == OK:
             status = TOO_FAST
             diag[1] = i
-        if xi >= period:
-            k = int(xi // period)
-            xi -= k * period
-            image_x[i] += k
-        elif xi < 0.0:
-            k = int((-xi) // period) + 1
-            xi += k * period
-            image_x[i] -= k
-            if xi >= period:  # -tiny + period rounds to period
-                xi -= period
-                image_x[i] += 1
         if use_top:
             ceiling = top - radius[i]
             if yi > ceiling:

@@ -12,8 +12,12 @@ Fixed base disks sit at indices >= n_mobile; base-base pairs are never listed. P
 stored as (min, max) index.
 """
 
+import math
+
 from sim.kernels._jit import inline, kernel
-from sim.kernels.pairs import min_image
+from sim.kernels.pairs import min_image, nearest_image
+
+SIGMA_PER_RADIUS = 2.0 * 2.0 ** (-1.0 / 6.0)  # sigma = 2**(-1/6) d = 2**(5/6) R
 
 
 @inline
@@ -37,14 +41,17 @@ def _cell_col(x, cell_w, n_cols):
 
 
 @kernel
-def build_pairs(x, y, radius, n_mobile, period, skin, max_radius,
-                cell_of, cell_start, cell_fill, cell_items, pair_i, pair_j):
-    """Rebuild the pair list; returns the number of pairs found.
+def build_pairs(x, y, image_x, radius, n_mobile, period, skin, max_radius,
+                cell_of, cell_start, cell_fill, cell_items, pair_i, pair_j,
+                pair_shift, pair_rc2, pair_sig2, pair_frac):
+    """Wrap x into [0, period), rebuild the pair list; returns the number of pairs found.
 
     Parameters
     ----------
     x, y : (n,) float64
-        Positions, x wrapped into [0, period).
+        Positions. x of the mobile grains is wrapped here (image_x counts the periods), and
+        only here: between builds it stays continuous, so that the stored shifts hold.
+    image_x : (n,) int64
     radius : (n,) float64
     n_mobile : int
         Grains before this index move; the rest are fixed base disks.
@@ -53,8 +60,19 @@ def build_pairs(x, y, radius, n_mobile, period, skin, max_radius,
     pair_i, pair_j : (cap,) int64
         Output. When more pairs exist than ``cap``, the count is still returned in full (the
         caller grows the buffers and calls again) but only ``cap`` are stored.
+    pair_shift, pair_rc2, pair_sig2, pair_frac : (cap,) float64
+        Output, per pair: x_i - x_j + shift is the nearest-image separation; the squared
+        contact distance (R_i + R_j)**2; sigma_ij**2; R_i / (R_i + R_j).
     """
     n = x.size
+    for i in range(n_mobile):
+        if x[i] >= period or x[i] < 0.0:
+            k = int(math.floor(x[i] / period))
+            x[i] -= k * period
+            image_x[i] += k
+            if x[i] >= period:  # -tiny + period rounds to period
+                x[i] -= period
+                image_x[i] += 1
     reach = 2.0 * max_radius + skin
     n_cols = max(int(period / reach), 3)  # the half stencil needs 3 distinct columns
     cell_w = period / n_cols
@@ -126,8 +144,17 @@ def build_pairs(x, y, radius, n_mobile, period, skin, max_radius,
                         cut = ri + radius[j]
                         if dx * dx + dy * dy < cut * cut:
                             if n_pairs < cap:
-                                pair_i[n_pairs] = min(i, j)
-                                pair_j[n_pairs] = max(i, j)
+                                a = min(i, j)
+                                b = max(i, j)
+                                pair_i[n_pairs] = a
+                                pair_j[n_pairs] = b
+                                d = x[a] - x[b]
+                                pair_shift[n_pairs] = min_image(d, period) - d
+                                rc = radius[a] + radius[b]
+                                pair_rc2[n_pairs] = rc * rc
+                                sig = SIGMA_PER_RADIUS * 0.5 * rc  # (sigma_i + sigma_j) / 2
+                                pair_sig2[n_pairs] = sig * sig
+                                pair_frac[n_pairs] = radius[a] / rc
                             n_pairs += 1
     return n_pairs
 
@@ -141,7 +168,7 @@ def brute_force_pairs(x, y, radius, n_mobile, period, skin):
         for j in range(i + 1, n):
             if i >= n_mobile and j >= n_mobile:
                 continue
-            dx = min_image(x[i] - x[j], period)
+            dx = nearest_image(x[i] - x[j], period)
             dy = y[i] - y[j]
             cut = radius[i] + radius[j] + skin
             if dx * dx + dy * dy < cut * cut:

@@ -9,7 +9,7 @@ import math
 import numpy as np
 
 from sim.kernels._jit import kernel
-from sim.kernels.pairs import min_image
+from sim.kernels.pairs import nearest_image
 
 
 @kernel
@@ -19,7 +19,7 @@ def max_overlap(x, y, radius, pair_i, pair_j, n_pairs, period):
     for k in range(n_pairs):
         i = pair_i[k]
         j = pair_j[k]
-        dx = min_image(x[i] - x[j], period)
+        dx = nearest_image(x[i] - x[j], period)
         dy = y[i] - y[j]
         rc = radius[i] + radius[j]
         r2 = dx * dx + dy * dy
@@ -37,7 +37,7 @@ def surface_height(x, y, radius, n_mobile, period, column_width):
     w = period / n_cols
     top = np.full(n_cols, -np.inf)
     for i in range(n_mobile):
-        c = int(x[i] / w)
+        c = int((x[i] - period * math.floor(x[i] / period)) / w)  # x is not wrapped between builds
         if c >= n_cols:
             c = n_cols - 1
         h = y[i] + radius[i]

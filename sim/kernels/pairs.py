@@ -29,8 +29,14 @@ def transverse_force(v_s, f_normal, mu, gamma_s):
 
 
 @inline
+def nearest_image(dx, period):
+    """Nearest periodic image of any separation along x."""
+    return dx - period * math.floor(dx / period + 0.5)
+
+
+@inline
 def min_image(dx, period):
-    """Nearest periodic image along x (the chute is at least 3 cut-offs long)."""
+    """Nearest periodic image along x for |dx| < 1.5 period (positions wrapped into the box)."""
     half = 0.5 * period
     if dx > half:
         return dx - period

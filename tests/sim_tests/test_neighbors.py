@@ -106,8 +106,25 @@ def test_build_pairs_on_random_points_with_many_sizes():
     pi, pj = np.zeros(cap, np.int64), np.zeros(cap, np.int64)
     scratch = [np.zeros(n, np.int64), np.zeros(2000, np.int64), np.zeros(2000, np.int64),
                np.zeros(n, np.int64)]
-    got = build_pairs(x, y, radius, n_mobile, period, skin, radius.max(), scratch[0],
-                      scratch[1], scratch[2], scratch[3], pi, pj)
+    x_given = x.copy()
+    x[:10] += period * np.arange(-5, 5)  # unwrapped positions: the build wraps them
+    image = np.zeros(n, np.int64)
+    consts = [np.zeros(cap) for _ in range(4)]
+    got = build_pairs(x, y, image, radius, n_mobile, period, skin, radius.max(), scratch[0],
+                      scratch[1], scratch[2], scratch[3], pi, pj, *consts)
+    np.testing.assert_allclose(x + image * period, x_given + (x_given * 0 + period)
+                               * np.r_[np.arange(-5, 5), np.zeros(n - 10)], rtol=1e-13)
+    assert np.all((x >= 0) & (x < period))
+    x = x_given
     want = set(brute_force_pairs(x, y, radius, n_mobile, period, skin))
     assert got == len(want)
     assert _as_set(pi, pj, got) == want
+    # the per-pair constants of the force loop
+    shift, rc2, sig2, frac = (c[:got] for c in consts)
+    a, b = pi[:got], pj[:got]
+    dx = x[a] - x[b] + shift
+    np.testing.assert_allclose(dx, dx - period * np.round(dx / period), atol=1e-12)
+    assert np.all(np.abs(dx) <= period / 2)
+    np.testing.assert_allclose(rc2, (radius[a] + radius[b]) ** 2, rtol=1e-14)
+    np.testing.assert_allclose(sig2, (2 ** (-1 / 6) * (radius[a] + radius[b])) ** 2, rtol=1e-14)
+    np.testing.assert_allclose(frac, radius[a] / (radius[a] + radius[b]), rtol=1e-14)
