@@ -70,7 +70,7 @@ class Case:
     def build(self):
         e, s = self.engine, self.engine.state
         build_pairs(s.x, s.y, s.image_x, s.radius, s.n_mobile, self.scene.chute.length,
-                    self.scene.neighbor.skin, e.max_radius, e._cell_of, e._cell_start,
+                    self.scene.neighbor.skin, e.small_radius, e.max_radius, e._cell_of, e._cell_start,
                     e._cell_fill, e._cell_items, *e._pair_arrays)
 
 

@@ -16,7 +16,7 @@ from sim.config import Scene
 from sim.kernels import status as st
 from sim.kernels.advance import advance_frictional, advance_frictionless
 from sim.kernels.forces import contact_forces_frictional, contact_forces_frictionless
-from sim.kernels.neighbors import build_pairs
+from sim.kernels.neighbors import build_pairs, cell_width
 from sim.kernels.observe import max_overlap, surface_height
 from sim.state import State, allocate_state
 
@@ -54,14 +54,12 @@ class Engine:
         self._diag = np.zeros(st.DIAG_SIZE, dtype=np.int64)
         n = self.state.n
         self.max_radius = float(self.state.radius.max())
-        reach = 2 * self.max_radius + scene.neighbor.skin
-        n_cols = int(ch.length / reach)
-        if n_cols < 3:  # validate_scene prevents it; the half-stencil cell list relies on it
-            raise ValueError(f"chute.length = {ch.length:g} must be at least 3 x {reach:g} "
-                             "(largest diameter + neighbor.skin)")
+        self.small_radius = self._small_class_radius()
+        cell_w = cell_width(ch.length, scene.neighbor.skin, self.small_radius)
+        n_cols = int(round(ch.length / cell_w))
         rows = max(64, 2 * n // n_cols + 8)
         if ch.top_wall:
-            rows = max(rows, int(ch.height / reach) + 8)
+            rows = max(rows, int(ch.height / cell_w) + 8)
         self._cell_of = np.zeros(n, np.int64)
         self._cell_items = np.zeros(n, np.int64)
         self._cell_start = np.zeros(rows * n_cols + 1, np.int64)
@@ -89,6 +87,24 @@ class Engine:
         self._rebuild()
         self._evaluate_forces()
 
+    def _small_class_radius(self) -> float:
+        """Radius bound of the neighbour list's small class (see build_pairs): the small
+        species and the base disks, unless the chute is too short for the big grains'
+        stencil, in which case everything is one class."""
+        s, sc = self.state, self.scene
+        small = np.concatenate([s.radius[: s.n_mobile][self.species == 0], s.radius[s.n_mobile:]])
+        r_s = float(small.max()) if small.size else self.max_radius
+        skin, L = sc.neighbor.skin, sc.chute.length
+        n_cols = int(round(L / cell_width(L, skin, r_s)))
+        span = int(np.ceil((2 * self.max_radius + skin) / cell_width(L, skin, r_s)))
+        if r_s < self.max_radius and n_cols < 2 * span + 1:
+            r_s = self.max_radius
+        reach = 2 * r_s + skin
+        if int(L / reach) < 3:  # validate_scene prevents it; the half stencil relies on it
+            raise ValueError(f"chute.length = {L:g} must be at least 3 x {reach:g} "
+                             "(largest diameter + neighbor.skin)")
+        return r_s
+
     # --- gravity and time ---------------------------------------------------------------
     def set_gravity(self, *, tilted: bool) -> None:
         pr = self.scene.protocol
@@ -112,7 +128,8 @@ class Engine:
         s = self.state
         while True:
             n = build_pairs(s.x, s.y, s.image_x, s.radius, s.n_mobile, self.scene.chute.length,
-                            self.scene.neighbor.skin, self.max_radius, self._cell_of,
+                            self.scene.neighbor.skin, self.small_radius, self.max_radius,
+                            self._cell_of,
                             self._cell_start, self._cell_fill, self._cell_items,
                             *self._pair_arrays)
             if n <= self._pair_i.size:
@@ -180,7 +197,8 @@ class Engine:
                 self._n_pairs, self._cell_of,
                 self._cell_start, self._cell_fill, self._cell_items, self._disp_range,
                 ch.length, ch.height, ch.top_wall, ch.base, c.gamma_n, c.gamma_s, c.mu,
-                self.gx, self.gy, sc.protocol.dt, sc.neighbor.skin, self.max_radius,
+                self.gx, self.gy, sc.protocol.dt, sc.neighbor.skin, self.small_radius,
+                self.max_radius,
                 MAX_STEP_FRACTION, *common_tail, self._sum_vx, self._sum_omega, self._count,
                 self._count_large, self._area, self._profile_steps, n_steps, resume, self._diag)
         else:
@@ -189,7 +207,8 @@ class Engine:
                 self._y_ref, s.radius, s.inv_mass, s.is_large, s.n_mobile, self._predict,
                 *self._pair_arrays, self._n_pairs, self._cell_of, self._cell_start, self._cell_fill,
                 self._cell_items, self._disp_range, ch.length, ch.height, ch.top_wall, ch.base, c.gamma_n,
-                self.gx, self.gy, sc.protocol.dt, sc.neighbor.skin, self.max_radius,
+                self.gx, self.gy, sc.protocol.dt, sc.neighbor.skin, self.small_radius,
+                self.max_radius,
                 MAX_STEP_FRACTION, *common_tail, self._sum_vx, self._count, self._count_large,
                 self._area, self._profile_steps, n_steps, resume, self._diag)
         self.rebuilds += int(self._diag[st.DIAG_REBUILDS])

@@ -34,7 +34,7 @@ def advance_frictionless(
         x, y, vx, vy, vdx, vdy, fx, fy, image_x, x_ref, y_ref, radius, inv_mass, is_large,
         n_mobile, predict, pair_i, pair_j, pair_shift, pair_rc2, pair_sig2, pair_frac, n_pairs_io,
         cell_of, cell_start, cell_fill, cell_items, disp_range,
-        period, top, use_top, use_base, gamma_n, gx, gy, dt, skin, max_radius, max_step_fraction,
+        period, top, use_top, use_base, gamma_n, gx, gy, dt, skin, small_radius, max_radius, max_step_fraction,
         layer_width, n_layers, profile_stride, step0, sum_vx, count, count_large, area,
         n_profile_steps, n_steps, resume, diag):
     if n_steps <= 0:
@@ -56,7 +56,7 @@ def advance_frictionless(
             return st, 0
     for s in range(n_steps):
         if resume and s == 0 or disp_range[0] ** 2 + disp_range[1] ** 2 > limit2:
-            n_pairs = build_pairs(x, y, image_x, radius, n_mobile, period, skin, max_radius,
+            n_pairs = build_pairs(x, y, image_x, radius, n_mobile, period, skin, small_radius, max_radius,
                                   cell_of, cell_start, cell_fill, cell_items, pair_i, pair_j,
                                   pair_shift, pair_rc2, pair_sig2, pair_frac)
             diag[DIAG_REBUILDS] += 1
@@ -99,7 +99,7 @@ def advance_frictional(
         x, y, vx, vy, omega, vdx, vdy, wd, fx, fy, torque, image_x, x_ref, y_ref, radius,
         inv_mass, inv_inertia, is_large, n_mobile, predict, pair_i, pair_j, pair_shift, pair_rc2,
         pair_sig2, pair_frac, n_pairs_io, cell_of, cell_start, cell_fill, cell_items, disp_range,
-        period, top, use_top, use_base, gamma_n, gamma_s, mu, gx, gy, dt, skin, max_radius,
+        period, top, use_top, use_base, gamma_n, gamma_s, mu, gx, gy, dt, skin, small_radius, max_radius,
         max_step_fraction, layer_width, n_layers, profile_stride, step0,
         sum_vx, sum_omega, count, count_large, area, n_profile_steps, n_steps, resume, diag):
     if n_steps <= 0:
@@ -122,7 +122,7 @@ def advance_frictional(
             return st, 0
     for s in range(n_steps):
         if resume and s == 0 or disp_range[0] ** 2 + disp_range[1] ** 2 > limit2:
-            n_pairs = build_pairs(x, y, image_x, radius, n_mobile, period, skin, max_radius,
+            n_pairs = build_pairs(x, y, image_x, radius, n_mobile, period, skin, small_radius, max_radius,
                                   cell_of, cell_start, cell_fill, cell_items, pair_i, pair_j,
                                   pair_shift, pair_rc2, pair_sig2, pair_frac)
             diag[DIAG_REBUILDS] += 1

@@ -93,7 +93,8 @@ def test_overflow_grows_the_buffer_and_resumes_the_same_trajectory():
     assert _contacts(eng) <= _engine_pairs(eng)
 
 
-def test_build_pairs_on_random_points_with_many_sizes():
+@pytest.mark.parametrize("small_radius", [1.2, 0.6, 0.3])  # one class; two classes
+def test_build_pairs_on_random_points_with_many_sizes(small_radius):
     rng = np.random.default_rng(5)
     n = 400
     period = 17.3
@@ -110,7 +111,8 @@ def test_build_pairs_on_random_points_with_many_sizes():
     x[:10] += period * np.arange(-5, 5)  # unwrapped positions: the build wraps them
     image = np.zeros(n, np.int64)
     consts = [np.zeros(cap) for _ in range(4)]
-    got = build_pairs(x, y, image, radius, n_mobile, period, skin, radius.max(), scratch[0],
+    got = build_pairs(x, y, image, radius, n_mobile, period, skin, small_radius, radius.max(),
+                      scratch[0],
                       scratch[1], scratch[2], scratch[3], pi, pj, *consts)
     np.testing.assert_allclose(x + image * period, x_given + (x_given * 0 + period)
                                * np.r_[np.arange(-5, 5), np.zeros(n - 10)], rtol=1e-13)
