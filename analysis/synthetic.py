@@ -44,6 +44,9 @@ class SyntheticRun:
     beta_deg, d_large, rotation, seed : run parameters stored like the simulator's.
     n_small, n_large : int
         Grain counts.
+    d_small_min : float
+        Small diameters are uniform in [d_small_min, 1] (1: monodisperse; paper Fig. 10
+        uses 0.75).
     run_id : str, optional
         Defaults to ``"synthetic-b<beta>-D<d_large>-s<seed>"``.
     chute_length : float
@@ -77,6 +80,7 @@ class SyntheticRun:
     d_large: float = 2.0
     n_small: int = 200
     n_large: int = 4
+    d_small_min: float = 1.0
     rotation: bool = True
     seed: int = 0
     run_id: str | None = None
@@ -189,7 +193,7 @@ class SyntheticRun:
             "title": "synthetic chute-flow run with planted answers",
             "param_protocol_beta_deg": float(self.beta_deg),
             "param_grains_d_large": float(self.d_large),
-            "param_grains_d_small_min": 1.0,
+            "param_grains_d_small_min": float(self.d_small_min),
             "param_grains_n_small": int(self.n_small),
             "param_grains_n_large": int(self.n_large),
             "param_contact_mu": 0.5,
@@ -202,7 +206,11 @@ class SyntheticRun:
 
     def static(self) -> dict:
         """Arguments of `RunWriter.write_static`."""
-        d = np.concatenate([np.ones(self.n_small), np.full(self.n_large, self.d_large)])
+        small = np.ones(self.n_small)
+        if self.d_small_min < 1.0:
+            rng = np.random.default_rng([self.seed, 1])  # independent of the noise stream
+            small = rng.uniform(self.d_small_min, 1.0, self.n_small)
+        d = np.concatenate([small, np.full(self.n_large, self.d_large)])
         species = np.concatenate([np.full(self.n_small, schema.SMALL, np.int8),
                                   np.full(self.n_large, schema.LARGE, np.int8)])
         lo = np.arange(self.n_layer) * self.layer_width

@@ -8,7 +8,6 @@ import pytest
 from analysis_plants import BETA_PLANTS, N_SEEDS
 
 from analysis import AnalysisError, profiles, synthetic
-from datasets.reader import open_run, open_runs
 
 
 def _slope(res):
@@ -17,8 +16,8 @@ def _slope(res):
     return np.polyfit(z[ok], v[ok], 1)[0]
 
 
-def test_linear_velocity_profile_recovered_over_runs(beta_runs):
-    ds = open_runs(beta_runs[:N_SEEDS])  # beta = 20 only
+def test_linear_velocity_profile_recovered_over_runs(opened, beta_runs):
+    ds = opened.runs(beta_runs[:N_SEEDS])  # beta = 20 only
     res = profiles.velocity_profile(ds, t_min=50.0)
     assert isinstance(res["avg"].data, da.Array), "profiles must stay lazy"
     res = res.compute()
@@ -33,8 +32,8 @@ def test_linear_velocity_profile_recovered_over_runs(beta_runs):
     assert res.attrs["t_min"] == 50.0 and res.attrs["units"] == "1"
 
 
-def test_profiles_grouped_by_beta(beta_runs):
-    res = profiles.velocity_profile(open_runs(beta_runs), by="beta_deg").compute()
+def test_profiles_grouped_by_beta(opened, beta_runs):
+    res = profiles.velocity_profile(opened.runs(beta_runs), by="beta_deg").compute()
     assert list(res["beta_deg"].to_numpy()) == sorted(BETA_PLANTS)
     for beta, plant in BETA_PLANTS.items():
         sub = res.sel(beta_deg=beta)
@@ -42,9 +41,9 @@ def test_profiles_grouped_by_beta(beta_runs):
         assert int(sub["n"].max()) == N_SEEDS
 
 
-def test_single_run_uses_time_blocks(exact_run):
+def test_single_run_uses_time_blocks(opened, exact_run):
     path, run = exact_run
-    res = profiles.velocity_profile(open_run(path), t_min=100.0, n_blocks=5).compute()
+    res = profiles.velocity_profile(opened.run(path), t_min=100.0, n_blocks=5).compute()
     assert res.attrs["error_method"] == "time blocks"
     assert res.attrs["n_error_samples"] == 5
     z = res["layer"].to_numpy()
@@ -53,8 +52,8 @@ def test_single_run_uses_time_blocks(exact_run):
     np.testing.assert_allclose(res["sem"].to_numpy()[filled], 0.0, atol=1e-12)
 
 
-def test_spin_profile_constant(beta_runs):
-    res = profiles.spin_profile(open_runs(beta_runs[:2])).compute()
+def test_spin_profile_constant(opened, beta_runs):
+    res = profiles.spin_profile(opened.runs(beta_runs[:2])).compute()
     v = res["avg"].to_numpy()
     np.testing.assert_allclose(v[np.isfinite(v)], -0.05, atol=0.01)
 
@@ -76,11 +75,11 @@ def test_weights_are_count_times_profile_steps():
     assert float(res2["avg"][0]) == pytest.approx((2 * 3 * 10 + 4 * 0.5 * 40) / (30 + 20))
 
 
-def test_spin_profile_needs_rotation(norot_run):
+def test_spin_profile_needs_rotation(opened, norot_run):
     with pytest.raises(AnalysisError, match="omega_layer"):
-        profiles.spin_profile(open_run(norot_run))
+        profiles.spin_profile(opened.run(norot_run))
 
 
-def test_empty_window_is_an_error(exact_run):
+def test_empty_window_is_an_error(opened, exact_run):
     with pytest.raises(AnalysisError, match="no records in the time window"):
-        profiles.velocity_profile(open_run(exact_run[0]), t_min=1e6)
+        profiles.velocity_profile(opened.run(exact_run[0]), t_min=1e6)

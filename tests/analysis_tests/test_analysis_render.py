@@ -2,19 +2,16 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
 from matplotlib.collections import EllipseCollection
 
 from analysis import AnalysisError, render, synthetic
-from datasets.reader import open_run, open_runs
 
 
-def test_snapshot_draws_disks_in_data_units(exact_run):
+def test_snapshot_draws_disks_in_data_units(opened, exact_run):
     path, run = exact_run
-    ds = open_run(path)
+    ds = opened.run(path)
     ax = render.snapshot(ds, 100.0)
     colls = [c for c in ax.collections if isinstance(c, EllipseCollection)]
     assert len(colls) == 3  # small, large, base
@@ -29,29 +26,29 @@ def test_snapshot_draws_disks_in_data_units(exact_run):
     assert ax.get_aspect() == 1.0
 
 
-def test_periodic_images_of_disks_cut_by_the_boundary(exact_run):
-    f = render.frame(open_run(exact_run[0]), 400.0)
-    ax = render.snapshot(open_run(exact_run[0]), 400.0, show_base=False)
+def test_periodic_images_of_disks_cut_by_the_boundary(opened, exact_run):
+    f = render.frame(opened.run(exact_run[0]), 400.0)
+    ax = render.snapshot(opened.run(exact_run[0]), 400.0, show_base=False)
     small = ax.collections[0]
     near = np.sum((f["x"][~f["large"]] < 0.5) | (f["x"][~f["large"]] > f["L"] - 0.5))
     assert len(small.get_offsets()) == (~f["large"]).sum() + near
 
 
-def test_snapshots_of_one_run_among_many(beta_runs):
-    axes = render.snapshots(open_runs(beta_runs[:2]), [0.0, 400.0], run=1)
+def test_snapshots_of_one_run_among_many(opened, beta_runs):
+    axes = render.snapshots(opened.runs(beta_runs[:2]), [0.0, 400.0], run=1)
     assert len(axes) == 2 and "s1" in axes[0].get_title()
     with pytest.raises(AnalysisError, match="out of range"):
-        render.snapshot(open_runs(beta_runs[:2]), run=5)
+        render.snapshot(opened.runs(beta_runs[:2]), run=5)
 
 
-def test_snapshot_needs_grain_fields(tmp_path):
+def test_snapshot_needs_grain_fields(opened, tmp_path):
     run = synthetic.SyntheticRun(n_small=10, n_large=1, n_time=3, grain_fields=())
     with pytest.raises(AnalysisError, match="grain_fields"):
-        render.snapshot(open_run(run.write(tmp_path / "nogr.nc")))
+        render.snapshot(opened.run(run.write(tmp_path / "nogr.nc")))
 
 
-def test_animation_gif_and_mp4_fallback(tmp_path, exact_run):
-    ds = open_run(exact_run[0])
+def test_animation_gif_and_mp4_fallback(opened, tmp_path, exact_run):
+    ds = opened.run(exact_run[0])
     out = render.animate(ds, tmp_path / "a.gif", times=[0.0, 200.0], dpi=30)
     assert out.exists() and out.stat().st_size > 0
     from matplotlib import animation
@@ -62,8 +59,15 @@ def test_animation_gif_and_mp4_fallback(tmp_path, exact_run):
         assert out.suffix == ".gif" and out.exists()
 
 
-def test_polydisperse_sizes_are_drawn(tmp_path):
-    run = dataclasses.replace(synthetic.SyntheticRun(n_small=10, n_large=1, n_time=3))
-    ds = open_run(run.write(tmp_path / "p.nc"))
-    ax = render.snapshot(ds)
-    assert ax.collections[1].get_offsets().shape[0] >= 1
+def test_polydisperse_disks_are_drawn_to_scale(opened, tmp_path):
+    run = synthetic.SyntheticRun(n_small=30, n_large=2, n_time=3, d_small_min=0.75,
+                                 d_large=3.0)
+    ds = opened.run(run.write(tmp_path / "p.nc"))
+    ax = render.snapshot(ds, show_base=False)
+    small, large = ax.collections[:2]
+    f = render.frame(ds)
+    d_small = f["d"][~f["large"]]
+    assert d_small.min() >= 0.75 and d_small.max() <= 1.0 and d_small.std() > 0.01
+    # Widths are diameters in data units (the first n entries are the unshifted disks).
+    np.testing.assert_allclose(small.get_widths()[: d_small.size], d_small)
+    np.testing.assert_allclose(large.get_widths(), 3.0)

@@ -45,3 +45,40 @@ def norot_run(tmp_path_factory) -> pathlib.Path:
     """A run without rotation (no omega_layer)."""
     run = dataclasses.replace(beta_run(20.0, 0), rotation=False, run_id="norot")
     return run.write(tmp_path_factory.mktemp("norot") / "norot.nc")
+
+
+class _Opener:
+    """Opens run files through datasets.reader and closes them when the test ends.
+
+    Every test closes what it opened: xarray keeps at most 128 netCDF handles
+    (file_cache_maxsize) and evicting one while another handle of the same file is still
+    open can crash libhdf5 (pydata/xarray#11581; seen here as a segfault once the
+    100-file test had pushed the cache over its limit).
+    """
+
+    def __init__(self):
+        self._open = []
+
+    def run(self, path, **kw):
+        from datasets.reader import open_run
+
+        self._open.append(ds := open_run(path, **kw))
+        return ds
+
+    def runs(self, paths, **kw):
+        from datasets.reader import open_runs
+
+        self._open.append(ds := open_runs(paths, **kw))
+        return ds
+
+    def close(self):
+        while self._open:
+            self._open.pop().close()
+
+
+@pytest.fixture
+def opened():
+    """`opened.run(path)` / `opened.runs(paths)`: open, and close at teardown."""
+    op = _Opener()
+    yield op
+    op.close()

@@ -12,7 +12,6 @@ import pytest
 
 import analysis
 from analysis import fits, profiles, segregation, synthetic
-from datasets.reader import open_runs
 
 ANALYSIS_DIR = pathlib.Path(analysis.__file__).parent
 
@@ -29,8 +28,8 @@ def _source_variables(arr) -> set[str]:
     return {n.split("-")[1] for n in names if n.startswith("open_dataset-")}
 
 
-def test_results_are_dask_backed_before_compute(beta_runs):
-    ds = open_runs(beta_runs)
+def test_results_are_dask_backed_before_compute(opened, beta_runs):
+    ds = opened.runs(beta_runs)
     results = {
         "profile": profiles.velocity_profile(ds, t_min=10, by="beta_deg"),
         "height": segregation.height_vs_time(ds),
@@ -49,12 +48,12 @@ def test_results_are_dask_backed_before_compute(beta_runs):
         "mean_height_large", "mean_downstream_distance"}
 
 
-def test_opening_100_small_runs_is_fast(tmp_path):
+def test_opening_100_small_runs_is_fast(opened, tmp_path):
     runs = synthetic.ensemble(100, n_small=10, n_large=1, n_time=6, n_layer=8, surface=6.0,
                               grain_fields=("x", "y"))
     synthetic.write_runs(tmp_path, runs)
     t0 = time.perf_counter()
-    ds = open_runs(str(tmp_path / "*.nc"))
+    ds = opened.runs(str(tmp_path / "*.nc"))
     prof = profiles.velocity_profile(ds)
     elapsed = time.perf_counter() - t0
     assert ds.sizes["run"] == 100 and _is_lazy(prof)

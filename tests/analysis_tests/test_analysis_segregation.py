@@ -7,32 +7,31 @@ import pytest
 from analysis_plants import BETA_PLANTS, N_SEEDS
 
 from analysis import AnalysisError, segregation
-from datasets.reader import open_run, open_runs
 
 
 def _first_record_at_or_after(times, t):
     return float(times[times >= t - 1e-9][0])
 
 
-def test_segregation_time_known(exact_run):
+def test_segregation_time_known(opened, exact_run):
     path, run = exact_run
-    res = segregation.segregation_time(open_run(path), fraction=0.9).compute()
+    res = segregation.segregation_time(opened.run(path), fraction=0.9).compute()
     expected = _first_record_at_or_after(run.times, run.time_to_reach(0.9 * run.surface))
     assert float(res["t_seg"][0]) == pytest.approx(expected)
     assert float(res["avg"]) == pytest.approx(expected)
     assert res.attrs["reference"] == "surface" and res.attrs["fraction"] == 0.9
 
 
-def test_completion_time_against_plateau(exact_run):
+def test_completion_time_against_plateau(opened, exact_run):
     path, run = exact_run
-    t = segregation.completion_time(open_run(path), fraction=0.5, reference="plateau")
+    t = segregation.completion_time(opened.run(path), fraction=0.5, reference="plateau")
     target = run.h0 + 0.5 * (run.top - run.h0)
     expected = _first_record_at_or_after(run.times, run.time_to_reach(target))
     assert float(t.compute()[0]) == pytest.approx(expected)
 
 
-def test_runs_that_never_segregate_give_nan(beta_runs):
-    res = segregation.segregation_time(open_runs(beta_runs), by="beta_deg").compute()
+def test_runs_that_never_segregate_give_nan(opened, beta_runs):
+    res = segregation.segregation_time(opened.runs(beta_runs), by="beta_deg").compute()
     slow, fast = res.sel(beta_deg=20.0), res.sel(beta_deg=26.0)
     assert int(slow["n"]) == 0 and int(slow["n_runs"]) == N_SEEDS
     assert np.isnan(float(slow["avg"]))
@@ -41,9 +40,9 @@ def test_runs_that_never_segregate_give_nan(beta_runs):
     assert set(res["beta_deg_of_run"].to_numpy()) == set(BETA_PLANTS)
 
 
-def test_flow_speed_and_heights_follow_the_plants(exact_run):
+def test_flow_speed_and_heights_follow_the_plants(opened, exact_run):
     path, run = exact_run
-    ds = open_run(path)
+    ds = opened.run(path)
     v = segregation.flow_speed(ds).compute()
     np.testing.assert_allclose(v["avg"], run.flow_speed(run.times), atol=1e-12)
     h = segregation.height_vs_time(ds, "mean", relative=True).compute()
@@ -52,9 +51,9 @@ def test_flow_speed_and_heights_follow_the_plants(exact_run):
     np.testing.assert_allclose(hmin["avg"], run.min_height(run.times), atol=1e-12)
 
 
-def test_height_vs_distance_parametric_and_interpolated(exact_run):
+def test_height_vs_distance_parametric_and_interpolated(opened, exact_run):
     path, run = exact_run
-    ds = open_run(path)
+    ds = opened.run(path)
     par = segregation.height_vs_distance(ds).compute()
     np.testing.assert_allclose(par["distance"], run.distance(run.times), atol=1e-12)
     grid = np.linspace(0.0, 1000.0, 21)
@@ -67,9 +66,9 @@ def test_height_vs_distance_parametric_and_interpolated(exact_run):
     assert np.isnan(itp["avg"].to_numpy()[~ok]).all()
 
 
-def test_two_runs_differing_only_in_beta_are_grouped(beta_runs):
+def test_two_runs_differing_only_in_beta_are_grouped(opened, beta_runs):
     pair = [beta_runs[0], beta_runs[N_SEEDS]]  # beta 20 and 26, seed 0 both
-    ds = open_runs(pair)
+    ds = opened.runs(pair)
     res = segregation.flow_speed(ds, by="beta_deg").compute()
     assert list(res["beta_deg"].to_numpy()) == [20.0, 26.0]
     assert (res["n"] == 1).all()
@@ -78,15 +77,15 @@ def test_two_runs_differing_only_in_beta_are_grouped(beta_runs):
                                atol=0.1)
 
 
-def test_speed_vs_height(beta_runs):
-    res = segregation.speed_vs_height(open_runs(beta_runs[:N_SEEDS])).compute()
+def test_speed_vs_height(opened, beta_runs):
+    res = segregation.speed_vs_height(opened.runs(beta_runs[:N_SEEDS])).compute()
     assert set(res.data_vars) >= {"avg", "sem", "height", "height_sem"}
     assert float(res["height"][0]) == pytest.approx(8.0, abs=0.05)
     assert (res["n"] == N_SEEDS).all()
 
 
-def test_bad_arguments(exact_run):
-    ds = open_run(exact_run[0])
+def test_bad_arguments(opened, exact_run):
+    ds = opened.run(exact_run[0])
     with pytest.raises(AnalysisError, match="stat"):
         segregation.height_vs_time(ds, "median")
     with pytest.raises(AnalysisError, match="fraction"):

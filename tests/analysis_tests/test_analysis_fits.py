@@ -8,7 +8,6 @@ import xarray as xr
 from analysis_plants import BETA_PLANTS
 
 from analysis import fits, synthetic
-from datasets.reader import open_run, open_runs
 
 
 def test_linear_fit_exact():
@@ -20,9 +19,9 @@ def test_linear_fit_exact():
     assert int(res["n_points"]) == 10
 
 
-def test_sqrt_law_exact_alpha_and_fit_range(exact_run):
+def test_sqrt_law_exact_alpha_and_fit_range(opened, exact_run):
     path, run = exact_run
-    res = fits.sqrt_law(open_run(path)).compute()
+    res = fits.sqrt_law(opened.run(path)).compute()
     assert float(res["alpha"][0]) == pytest.approx(run.alpha, rel=1e-10)
     assert float(res["alpha_pooled"]) == pytest.approx(run.alpha, rel=1e-10)
     # Range ends at the first record where 90 % of the climb to the plateau is done.
@@ -35,15 +34,15 @@ def test_sqrt_law_exact_alpha_and_fit_range(exact_run):
 
 
 @pytest.mark.parametrize("method", ["curve_fit", "loglog"])
-def test_free_exponent_is_one_half_on_exact_data(exact_run, method):
+def test_free_exponent_is_one_half_on_exact_data(opened, exact_run, method):
     path, run = exact_run
-    res = fits.power_law(open_run(path), method=method).compute()
+    res = fits.power_law(opened.run(path), method=method).compute()
     assert float(res["b"][0]) == pytest.approx(0.5, abs=1e-6)
     assert float(res["a"][0]) == pytest.approx(run.alpha, rel=1e-5)
 
 
-def test_sqrt_law_ensemble_by_beta(beta_runs):
-    ds = open_runs(beta_runs)
+def test_sqrt_law_ensemble_by_beta(opened, beta_runs):
+    ds = opened.runs(beta_runs)
     sq = fits.sqrt_law(ds, by="beta_deg", n_boot=300, seed=1).compute()
     pw = fits.power_law(ds, by="beta_deg", n_boot=50, seed=1).compute()
     for beta, plant in BETA_PLANTS.items():
@@ -59,31 +58,31 @@ def test_sqrt_law_ensemble_by_beta(beta_runs):
                                BETA_PLANTS[26.0]["alpha"], rtol=0.02)
 
 
-def test_bootstrap_is_seeded(beta_runs):
-    ds = open_runs(beta_runs[:4])
+def test_bootstrap_is_seeded(opened, beta_runs):
+    ds = opened.runs(beta_runs[:4])
     a = fits.sqrt_law(ds, n_boot=200, seed=3)["alpha_pooled_se"].compute()
     b = fits.sqrt_law(ds, n_boot=200, seed=3)["alpha_pooled_se"].compute()
     c = fits.sqrt_law(ds, n_boot=200, seed=4)["alpha_pooled_se"].compute()
     assert float(a) == float(b) != float(c)
 
 
-def test_absolute_height_fit(tmp_path):
+def test_absolute_height_fit(opened, tmp_path):
     run = synthetic.SyntheticRun(h0=0.0, alpha=0.7, n_small=20, n_large=2, n_time=51)
-    ds = open_run(run.write(tmp_path / "abs.nc"))
+    ds = opened.run(run.write(tmp_path / "abs.nc"))
     res = fits.sqrt_law(ds, relative=False).compute()
     assert float(res["alpha"][0]) == pytest.approx(0.7, rel=1e-10)
     assert res.attrs["relative"] == 0 and "absolute" in res.attrs["h_definition"]
 
 
-def test_min_height_fit_uses_min_variable(exact_run):
-    res = fits.sqrt_law(open_run(exact_run[0]), stat="min").compute()
+def test_min_height_fit_uses_min_variable(opened, exact_run):
+    res = fits.sqrt_law(opened.run(exact_run[0]), stat="min").compute()
     assert res.attrs["statistic"] == "min"
     assert np.isfinite(float(res["alpha"][0]))
 
 
-def test_rise_rate_against_d_large(climb_runs):
+def test_rise_rate_against_d_large(opened, climb_runs):
     paths, rates = climb_runs
-    res = fits.rise_rate(open_runs(paths), by="d_large").compute()
+    res = fits.rise_rate(opened.runs(paths), by="d_large").compute()
     np.testing.assert_allclose(res["rate_mean"], list(rates.values()), rtol=0.03)
     assert (res["n"] == 3).all()
     assert (res["rate_sem"] > 0).all()
