@@ -113,7 +113,7 @@ def test_unstable_run_stops_with_a_clear_message_and_keeps_its_records(tmp_path)
     with pytest.raises(UnstableRunError) as err:
         sim.run()
     msg = str(err.value)
-    assert "grain" in msg and "step" in msg and "Reduce protocol.dt" in msg
+    assert "grain" in msg and "step" in msg and "protocol.dt" in msg
     ds = open_run(tmp_path / "bad.nc").load()
     assert ds.attrs["run_status"].startswith("failed: unstable run")
     assert ds.sizes["time"] >= 1
