@@ -19,10 +19,18 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 from sim.config import merge, scene_from_dict
-from sim.kernels.forces import contact_forces_frictional, contact_forces_frictionless
-from sim.kernels.neighbors import build_pairs
+from sim.engine import Engine
+from sim.kernels import forces as new_forces
+from sim.kernels import neighbors as new_neighbors
 from sim.simulation import Simulation
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import baseline_kernels  # noqa: E402  (the kernels before issue 5, frozen)
+from baseline_kernels import forces as old_forces  # noqa: E402
+from baseline_kernels import neighbors as old_neighbors  # noqa: E402
 
 
 def _timed(fn, repeats):
@@ -37,12 +45,17 @@ def _timed(fn, repeats):
 
 
 class Case:
-    def __init__(self, name, data, tmp: Path, settle: int, develop: int):
+    def __init__(self, name, data, tmp: Path, settle: int, develop: int, baseline=False,
+                 profiles=True):
         self.name = name
+        self.baseline = baseline
+        self.profiles = profiles
         self.scene = scene_from_dict(data)
-        self.sim = Simulation(self.scene, tmp / f"{name}.nc", overwrite=True)
+        self.sim = Simulation(self.scene, tmp / f"{name.replace(' ', '_')}.nc", overwrite=True)
         self.sim.open()
         eng = self.engine = self.sim.engine
+        if baseline:
+            baseline_kernels.attach(eng)
         eng.accumulate_profiles = False
         eng.advance(settle)
         self.sim.tilt()
@@ -52,12 +65,13 @@ class Case:
     def forces(self):
         e, s, c = self.engine, self.engine.state, self.scene.contact
         p, n = e._pair_arrays, e._n_pairs[0]
+        k = old_forces if self.baseline else new_forces
         if e.rotating:
-            contact_forces_frictional(s.x, s.y, s.vx, s.vy, s.omega, p[0], p[1], n, *p[2:],
-                                      c.gamma_n, c.gamma_s, c.mu, s.fx, s.fy, s.torque)
+            k.contact_forces_frictional(s.x, s.y, s.vx, s.vy, s.omega, p[0], p[1], n, *p[2:],
+                                        c.gamma_n, c.gamma_s, c.mu, s.fx, s.fy, s.torque)
         else:
-            contact_forces_frictionless(s.x, s.y, s.vx, s.vy, p[0], p[1], n, *p[2:5], c.gamma_n,
-                                        s.fx, s.fy)
+            k.contact_forces_frictionless(s.x, s.y, s.vx, s.vy, p[0], p[1], n, *p[2:5],
+                                          c.gamma_n, s.fx, s.fy)
 
     def record_time(self, repeats=3):
         """Median time of one record (observables, append, sync); one step between them."""
@@ -69,7 +83,8 @@ class Case:
 
     def build(self):
         e, s = self.engine, self.engine.state
-        build_pairs(s.x, s.y, s.image_x, s.radius, s.n_mobile, self.scene.chute.length,
+        k = old_neighbors if self.baseline else new_neighbors
+        k.build_pairs(s.x, s.y, s.image_x, s.radius, s.n_mobile, self.scene.chute.length,
                     self.scene.neighbor.skin, e.small_radius, e.max_radius, e._cell_of, e._cell_start,
                     e._cell_fill, e._cell_items, *e._pair_arrays)
 
@@ -80,12 +95,22 @@ def main(argv=None):
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--settle", type=int, default=20000)
     p.add_argument("--develop", type=int, default=20000, help="flow steps before timing")
+    p.add_argument("--no-baseline", action="store_true",
+                   help="skip the side-by-side run of the kernels before issue 5")
+    p.add_argument("--scaling", action="store_true",
+                   help="also time long chutes from 2,000 to 1,000,000 grains (several minutes)")
     args = p.parse_args(argv)
     base = {"protocol": {"settle_steps": args.settle}}
-    variants = [("b20 rotation", base), ("b20 no rotation", merge(base, {"contact": {"rotation": False}}))]
+    norot = merge(base, {"contact": {"rotation": False}})
+    variants = [("b20 rotation", base, False), ("b20 no rotation", norot, False),
+                ("b20 rotation before", base, True), ("b20 no rotation before", norot, True),
+                ("b20 rotation no profiles", base, False)]
+    if args.no_baseline:
+        variants = [variants[k] for k in (0, 1, 4)]
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        cases = [Case(name, data, Path(tmp), args.settle, args.develop) for name, data in variants]
+        cases = [Case(name, data, Path(tmp), args.settle, args.develop, baseline=b,
+                      profiles="no profiles" not in name) for name, data, b in variants]
         for c in cases:  # warm-up: every kernel compiled (or loaded from the cache)
             c.engine.advance(10)
             c.forces()
@@ -97,7 +122,7 @@ def main(argv=None):
             for c in cases:
                 t = timings[c.name]
                 r0 = c.engine.rebuilds
-                c.engine.accumulate_profiles = True
+                c.engine.accumulate_profiles = c.profiles
                 t["step"].append(_timed(lambda: c.engine.advance(args.steps), 1) / args.steps)
                 t["rebuilds"].append(c.engine.rebuilds - r0)
                 t["force"].append(_timed(c.forces, 20) )
@@ -114,14 +139,55 @@ def main(argv=None):
                          args.steps / max(t["rebuilds"], 1), c.engine._n_pairs[0] / c.n))
             c.sim.writer.close("completed")
     ref = rows[0][3]
-    print(f"{'scene':17s} {'grains':>6s} {'us/step':>8s} {'ns/grain-step':>13s} {'vs rotation':>11s} "
+    print(f"{'scene':24s} {'grains':>6s} {'us/step':>8s} {'ns/grain-step':>13s} {'vs rotation':>11s} "
           f"{'forces':>7s} {'pairs':>6s} {'output':>7s} {'steps/rebuild':>13s} {'pairs/grain':>11s}")
     for name, n, us, ns, f, b, o, per, ppg in rows:
-        print(f"{name:17s} {n:6d} {us:8.1f} {ns:13.1f} {ns / ref:11.2f} {f:7.0%} {b:6.0%} {o:7.0%} "
+        print(f"{name:24s} {n:6d} {us:8.1f} {ns:13.1f} {ns / ref:11.2f} {f:7.0%} {b:6.0%} {o:7.0%} "
               f"{per:13.1f} {ppg:11.2f}")
     print(f"(median of {args.repeats} x {args.steps} steps after {args.settle} settle + {args.develop} "
           f"flow steps; 'forces', 'pairs' = share of a step; 'output' = share of the run time at "
           f"output.interval = {cases[0].scene.output.interval})", file=sys.stderr)
+    by = {r[0]: r for r in rows}
+    if not args.no_baseline:
+        print(f"\n{'scene':24s} {'before ns':>9s} {'after ns':>9s} {'after/before':>12s}")
+        for name in ("b20 rotation", "b20 no rotation"):
+            b, a = by[name + " before"][3], by[name][3]
+            print(f"{name:24s} {b:9.1f} {a:9.1f} {a / b:12.3f}")
+    if args.scaling:
+        scaling(args.repeats)
+
+
+def engine_bytes(eng: Engine) -> int:
+    """Bytes of every numpy array the engine and its state hold."""
+    seen, total = set(), 0
+    for obj in (eng, eng.state):
+        for v in vars(obj).values():
+            if isinstance(v, np.ndarray) and id(v) not in seen:
+                seen.add(id(v))
+                total += v.nbytes
+    return total
+
+
+def scaling(repeats: int, factors=(1, 10, 100, 500)):
+    """Long chutes: L = 75 k with 2020 k grains (same depth), short settle, then timed steps.
+
+    The state is a falling, colliding pack rather than the developed flow of the main table
+    (a 1e6-grain settle would take an hour), so compare the rows with each other.
+    """
+    print(f"\n{'grains':>9s} {'L':>7s} {'ns/grain-step':>13s} {'vs 2k':>6s} {'bytes/grain':>11s}")
+    ref = None
+    for k in factors:
+        data = {"grains": {"n_small": 2000 * k, "n_large": 20 * k}, "chute": {"length": 75.0 * k},
+                "protocol": {"settle_steps": 0}, "output": {"interval": 10 ** 9}}
+        eng = Engine(scene_from_dict(data))
+        eng.accumulate_profiles = False
+        eng.advance(3000)
+        steps = max(20, 100000 // k)
+        t = _timed(lambda: eng.advance(steps), repeats) / steps / eng.state.n_mobile * 1e9
+        ref = ref or t
+        print(f"{eng.state.n_mobile:9d} {75.0 * k:7g} {t:13.1f} {t / ref:6.2f} "
+              f"{engine_bytes(eng) / eng.state.n_mobile:11.0f}")
+        sys.stdout.flush()
 
 
 if __name__ == "__main__":

@@ -99,9 +99,11 @@ class Protocol:
     dt: float = 1e-3
     settle_steps: int = 20_000   # with vertical gravity, before the tilt
     steps: int = 200_000         # measured steps after the tilt (t = 200)
-    # velocity the damping forces see: "predicted" v(t+dt/2) + dt/2 a(t) (second order), or
-    # "half_step" v(t+dt/2) as the two-part leapfrog has it (first order in damped contacts)
-    damping_velocity: str = "predicted"
+    # velocity the damping forces see: "half_step" v(t+dt/2), the two-part leapfrog as it is
+    # (first order in an isolated damped contact, stable to gamma dt / m < 2: at dt = 1e-3 the
+    # base flow matches a dt = 1e-4 run), or "predicted" v(t+dt/2) + dt/2 a(t) (second order
+    # in isolated contacts, but stable only to gamma dt / m < 1: 13 % off at dt = 1e-3)
+    damping_velocity: str = "half_step"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -386,32 +388,39 @@ def _range(problems, path, value, lo=None, hi=None, *, lo_open=False, hi_open=Fa
 def stability_dt_limit(scene: Scene) -> tuple[float, str]:
     """Largest dt the explicit integrator is expected to handle, and what sets it.
 
-    Two estimates, each for the lightest pair of the scene (a grain against a fixed base disk
-    counts as a pair with reduced mass m): the LJ contact oscillation, stiffness
+    Estimates for the lightest pair of the scene (two of the smallest grains; a lone grain
+    against a fixed base disk has reduced mass m): the LJ contact oscillation, stiffness
     k = 72 / r_c**2 at contact, needs dt * sqrt(k / m_red) < 0.5 (a quarter of the leapfrog
-    limit, since the LJ wall stiffens under compression); a damping rate c = gamma * (1/m_red)
-    (times 3 for the transverse force, which also spins both disks) needs dt * c < 2, the
-    explicit-integration limit of exponential decay.
+    limit: the LJ wall stiffens under compression); a damping rate c = gamma / m_red (times
+    3 for the transverse force, which also spins both disks) needs dt * c below the limit of
+    the damping-velocity variant: 2 for "half_step", 1 for "predicted" (its extrapolated
+    velocity halves the stable range; scripts/stress_stability.py measures the real limits,
+    which several simultaneous contacts lower further, so this is a necessary condition).
     """
     g = scene.grains
     diam = [g.d_small_min if g.polydisperse else g.d_small]
+    n = g.n_small + g.n_large
     if g.n_large and not g.explicit:
         diam.append(g.d_large)
     if g.explicit:
         diam = [e.diameter for e in g.explicit]
+        n = len(g.explicit)
     d_min = min(diam)
     m_min = d_min ** 2
-    partner_inv_mass = 0.0 if scene.chute.base else 1.0 / m_min
-    inv_m_red = 1.0 / m_min + partner_inv_mass
-    r_c = (d_min + (scene.chute.base_diameter if scene.chute.base else d_min)) / 2
-    k = 72.0 / r_c ** 2
+    inv_m_red = (2.0 if n >= 2 or not scene.chute.base else 1.0) / m_min
+    partner = d_min if n >= 2 or not scene.chute.base else scene.chute.base_diameter
+    k = 72.0 / ((d_min + partner) / 2) ** 2
     limits = [(0.5 / math.sqrt(k * inv_m_red), f"the contact stiffness of the smallest grain (d = {d_min:g})")]
+    damp = 2.0 if scene.protocol.damping_velocity == "half_step" else 1.0
+    variant = f'protocol.damping_velocity = "{scene.protocol.damping_velocity}"'
     if scene.contact.gamma_n > 0:
-        limits.append((2.0 / (scene.contact.gamma_n * inv_m_red),
-                       f"contact.gamma_n = {scene.contact.gamma_n:g} on the smallest grain (d = {d_min:g})"))
+        limits.append((damp / (scene.contact.gamma_n * inv_m_red),
+                       f"contact.gamma_n = {scene.contact.gamma_n:g} on the smallest grains "
+                       f"(d = {d_min:g}) with {variant}"))
     if scene.rotating:
-        limits.append((2.0 / (3.0 * scene.contact.gamma_s * inv_m_red),
-                       f"contact.gamma_s = {scene.contact.gamma_s:g} on the smallest grain (d = {d_min:g})"))
+        limits.append((damp / (3.0 * scene.contact.gamma_s * inv_m_red),
+                       f"contact.gamma_s = {scene.contact.gamma_s:g} on the smallest grains "
+                       f"(d = {d_min:g}) with {variant}"))
     return min(limits)
 
 

@@ -12,7 +12,7 @@ import math
 import numpy as np
 
 from sim.build import base_positions, initial_grains
-from sim.config import Scene
+from sim.config import Scene, stability_dt_limit
 from sim.kernels import status as st
 from sim.kernels.advance import advance_frictional, advance_frictionless
 from sim.kernels.forces import contact_forces_frictional, contact_forces_frictionless
@@ -23,6 +23,11 @@ from sim.state import State, allocate_state
 # A grain may move at most this fraction of its radius in one step; beyond it the contact
 # forces are no longer resolved and the run is stopped (status TOO_FAST).
 MAX_STEP_FRACTION = 0.2
+# Two grains may overlap by at most this fraction of their contact distance R_i + R_j
+# (status DEEP_OVERLAP). At r = r_c / 2 the LJ wall is ~1e3 times stiffer than at contact
+# (dt = 1e-3 is then at the leapfrog's stability edge for unit grains); the paper's base case
+# peaks near 0.27 (the weight of a 30-grain column), g = 1000 on a 10-grain layer near 0.45.
+MAX_OVERLAP = 0.5
 # Columns for the free-surface height (see datasets.schema: surface_height).
 SURFACE_COLUMN_WIDTH = 2.0
 
@@ -52,6 +57,7 @@ class Engine:
         self.tilt_step: int | None = None
         self.rebuilds = 0
         self._diag = np.zeros(st.DIAG_SIZE, dtype=np.int64)
+        self._deep2 = (1.0 - MAX_OVERLAP) ** 2
         n = self.state.n
         self.max_radius = float(self.state.radius.max())
         self.small_radius = self._small_class_radius()
@@ -85,7 +91,12 @@ class Engine:
         self.accumulate_profiles = True
         self.set_gravity(tilted=scene.protocol.settle_steps == 0)
         self._rebuild()
-        self._evaluate_forces()
+        deep = self._evaluate_forces()
+        if deep >= 0:  # the initial positions overlap beyond the bound
+            self._diag[st.DIAG_GRAIN] = self._pair_i[deep]
+            self._diag[st.DIAG_PARTNER] = self._pair_j[deep]
+            self._diag[st.DIAG_STEP] = 0
+            self._raise_unstable(st.DEEP_OVERLAP)
 
     def _small_class_radius(self) -> float:
         """Radius bound of the neighbour list's small class (see build_pairs): the small
@@ -155,16 +166,16 @@ class Engine:
         return (self._pair_i, self._pair_j, self._pair_shift, self._pair_rc2, self._pair_sig2,
                 self._pair_frac)
 
-    def _evaluate_forces(self) -> None:
+    def _evaluate_forces(self) -> int:
         s, c = self.state, self.scene.contact
         args = (s.x, s.y, s.vx, s.vy)
         p = self._pair_arrays
         n = self._n_pairs[0]
         if self.rotating:
-            contact_forces_frictional(*args, s.omega, p[0], p[1], n, *p[2:], c.gamma_n,
-                                      c.gamma_s, c.mu, s.fx, s.fy, s.torque)
-        else:
-            contact_forces_frictionless(*args, p[0], p[1], n, *p[2:5], c.gamma_n, s.fx, s.fy)
+            return contact_forces_frictional(*args, s.omega, p[0], p[1], n, *p[2:], c.gamma_n,
+                                             c.gamma_s, c.mu, s.fx, s.fy, s.torque, self._deep2)
+        return contact_forces_frictionless(*args, p[0], p[1], n, *p[2:5], c.gamma_n, s.fx, s.fy,
+                                           self._deep2)
 
     def advance(self, n_steps: int) -> None:
         """Advance ``n_steps`` steps; raises UnstableRunError at the first bad step."""
@@ -199,7 +210,7 @@ class Engine:
                 ch.length, ch.height, ch.top_wall, ch.base, c.gamma_n, c.gamma_s, c.mu,
                 self.gx, self.gy, sc.protocol.dt, sc.neighbor.skin, self.small_radius,
                 self.max_radius,
-                MAX_STEP_FRACTION, *common_tail, self._sum_vx, self._sum_omega, self._count,
+                MAX_STEP_FRACTION, self._deep2, *common_tail, self._sum_vx, self._sum_omega, self._count,
                 self._count_large, self._area, self._profile_steps, n_steps, resume, self._diag)
         else:
             status, done = advance_frictionless(
@@ -209,7 +220,7 @@ class Engine:
                 self._cell_items, self._disp_range, ch.length, ch.height, ch.top_wall, ch.base, c.gamma_n,
                 self.gx, self.gy, sc.protocol.dt, sc.neighbor.skin, self.small_radius,
                 self.max_radius,
-                MAX_STEP_FRACTION, *common_tail, self._sum_vx, self._count, self._count_large,
+                MAX_STEP_FRACTION, self._deep2, *common_tail, self._sum_vx, self._count, self._count_large,
                 self._area, self._profile_steps, n_steps, resume, self._diag)
         self.rebuilds += int(self._diag[st.DIAG_REBUILDS])
         return status, done
@@ -221,22 +232,48 @@ class Engine:
         t = (step - (self.tilt_step if self.tilt_step is not None else pr.settle_steps)) * pr.dt
         where = f"at t = {t:.6g} (step {step})"
         d = 2 * s.radius[grain] if 0 <= grain < s.n else float("nan")
+        dt_max, why = stability_dt_limit(self.scene)
+        over = pr.dt > dt_max
+        dt_cure = (f"protocol.dt = {pr.dt:g} is {pr.dt / dt_max:.3g} x the estimated stability "
+                   f"limit {dt_max:.3g} (set by {why}): use dt <= {dt_max:.3g}" if over else
+                   f"reduce protocol.dt (now {pr.dt:g}, estimated limit {dt_max:.3g})")
+        soften = (f"lower protocol.g (now {pr.g:g}) or protocol.beta_deg (now {pr.beta_deg:g})")
         if status & st.NONFINITE:
             what = f"grain {grain} (d = {d:g}) got a non-finite position or velocity {where}"
+            cure = f"{dt_cure}; check the initial overlaps"
         elif status & st.TOO_FAST:
             speed = math.hypot(s.vx[grain], s.vy[grain])
+            need = MAX_STEP_FRACTION * 0.5 * d / speed if speed > 0 else float("nan")
             what = (f"grain {grain} (d = {d:g}) moved {speed * pr.dt / d:.3g} d in one step "
                     f"(speed {speed:.4g}) {where}; the limit is {MAX_STEP_FRACTION / 2:g} d")
+            cure = (f"{dt_cure}; at this speed a step must be below {need:.3g}; if the flow "
+                    f"runs away (a steep slope or strong gravity), {soften}")
         elif status & st.BELOW_BASE:
             what = (f"grain {grain} (d = {d:g}) passed through the base (y = {s.y[grain]:.4g}) "
                     f"{where}")
+            cure = (f"{dt_cure}; or {soften}, or start the grains above the base disks "
+                    f"(y >= {0.5 * (d + self.scene.chute.base_diameter):.3g} clears them)")
+        elif status & st.DEEP_OVERLAP:
+            other = int(self._diag[st.DIAG_PARTNER])
+            ov = self._pair_overlap(grain, other)
+            kind = "base disk" if other >= s.n_mobile else "grain"
+            d_o = 2 * s.radius[other]
+            what = (f"grain {grain} (d = {d:g}) and {kind} {other} (d = {d_o:g}) overlap by "
+                    f"{ov:.3g} of their contact distance {where}; the bound is {MAX_OVERLAP:g}")
+            cure = (f"if it is in the initial positions, separate them; else {dt_cure}, or "
+                    f"{soften} (the weight of a deep layer presses grains together)")
         else:
             what = f"kernel status {status} {where}"
-        cure = (f"Reduce protocol.dt (now {pr.dt:g}), or soften the scene: lower protocol.g "
-                f"(now {pr.g:g}) or protocol.beta_deg (now {pr.beta_deg:g}), or check the initial "
-                f"overlaps.")
-        raise UnstableRunError(f"unstable run: {what}. {cure}", step=step, grain=grain,
+            cure = dt_cure
+        raise UnstableRunError(f"unstable run: {what}. Cure: {cure}.", step=step, grain=grain,
                                status=status)
+
+    def _pair_overlap(self, i: int, j: int) -> float:
+        s, L = self.state, self.scene.chute.length
+        dx = s.x[i] - s.x[j]
+        dx -= L * math.floor(dx / L + 0.5)
+        rc = s.radius[i] + s.radius[j]
+        return (rc - math.hypot(dx, s.y[i] - s.y[j])) / rc
 
     # --- observers ----------------------------------------------------------------------
     def take_profiles(self) -> dict[str, np.ndarray]:
@@ -274,3 +311,66 @@ class Engine:
         s = self.state
         return float(surface_height(s.x, s.y, s.radius, s.n_mobile, self.scene.chute.length,
                                     SURFACE_COLUMN_WIDTH))
+
+    # --- checkpoints (sim.checkpoint writes them to disk) -------------------------------
+    # Everything of plain data is captured generically (every array and scalar attribute
+    # of the engine and of its state), so a buffer added later is checkpointed too. The
+    # pair list is restored as it was, order and capacity included: forces are summed in
+    # list order, and a different capacity would change when a rebuild overflows.
+    _CHECKPOINT_SKIP = frozenset({"scene", "rng", "state"})
+
+    def _checkpoint_parts(self):
+        yield "engine.", self
+        yield "state.", self.state
+
+    def checkpoint_state(self) -> tuple[dict[str, np.ndarray], dict]:
+        """The complete dynamic state: ``(arrays, scalars)``, both keyed ``"engine.<attr>"``
+        or ``"state.<attr>"``; ``scalars`` (JSON-able) also holds the generator's state under
+        ``"rng"``. Arrays are copies. `restore_state` of the result into an engine of the
+        same scene continues bit for bit as this one would."""
+        arrays: dict[str, np.ndarray] = {}
+        scalars: dict = {}
+        for prefix, obj in self._checkpoint_parts():
+            for name, value in vars(obj).items():
+                if prefix == "engine." and name in self._CHECKPOINT_SKIP:
+                    continue
+                if isinstance(value, np.ndarray):
+                    arrays[prefix + name] = value.copy()
+                elif value is None or isinstance(value, (bool, int, float, str, np.generic)):
+                    scalars[prefix + name] = value.item() if isinstance(value, np.generic) else value
+        scalars["rng"] = self.rng.bit_generator.state
+        return arrays, scalars
+
+    def restore_state(self, arrays: dict[str, np.ndarray], scalars: dict) -> None:
+        """Put back a `checkpoint_state`; ValueError if it does not fit this engine (another
+        scene or another software version)."""
+        have_arrays, have_scalars = self.checkpoint_state()
+        problems = []
+        for kind, have, got in (("array", have_arrays, arrays), ("value", have_scalars, scalars)):
+            missing = sorted(set(have) - set(got))
+            extra = sorted(set(got) - set(have))
+            if missing:
+                problems.append(f"lacks the {kind}s {missing}")
+            if extra:
+                problems.append(f"has unknown {kind}s {extra}")
+        for key, value in arrays.items():
+            if key in have_arrays and value.dtype != have_arrays[key].dtype:
+                problems.append(f"{key} has dtype {value.dtype}, expected {have_arrays[key].dtype}")
+        if problems:
+            raise ValueError("the checkpoint does not fit this engine (another scene or "
+                             "software version?): it " + "; ".join(problems))
+        objs = dict(self._checkpoint_parts())
+        for key, value in arrays.items():
+            prefix, name = key.split(".", 1)
+            obj = objs[prefix + "."]
+            current = getattr(obj, name)
+            if current.shape == value.shape:
+                current[...] = value  # in place: whatever holds a reference sees it
+            else:
+                setattr(obj, name, np.array(value, copy=True))
+        for key, value in scalars.items():
+            if key == "rng":
+                continue
+            prefix, name = key.split(".", 1)
+            setattr(objs[prefix + "."], name, value)
+        self.rng.bit_generator.state = scalars["rng"]

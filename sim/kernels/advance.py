@@ -16,7 +16,8 @@ order estimate v(t + dt/2) + dt/2 a(t) of v(t + dt) (``predict``; see sim.kernel
 Phases 5-6 of one step and phase 1 of the next run in one fused pass over the grains
 (`sim.kernels.integrate`); the arithmetic is the same, operation for operation.
 
-Returns (status, steps completed) and writes diagnostics into ``diag``. On PAIR_OVERFLOW
+Returns (status, steps completed) and writes diagnostics into ``diag``. A pair closer than
+sqrt(deep2) r_c stops the run in phase 4 (DEEP_OVERLAP, both grains in ``diag``). On PAIR_OVERFLOW
 the step is left after phase 2; call again with ``resume = True`` once the buffers are
 grown: the first step then starts at phase 3 with a rebuild.
 """
@@ -25,8 +26,20 @@ from sim.kernels._jit import kernel
 from sim.kernels.forces import frictional_forces, frictionless_forces
 from sim.kernels.integrate import drift, kick_frictional, kick_frictionless
 from sim.kernels.neighbors import build_pairs, store_reference
-from sim.kernels.status import (DIAG_GRAIN, DIAG_PAIRS_NEEDED, DIAG_REBUILDS, DIAG_STATUS,
-                                DIAG_STEP, OK, PAIR_OVERFLOW)
+from sim.kernels.status import (DEEP_OVERLAP, DIAG_GRAIN, DIAG_PAIRS_NEEDED, DIAG_PARTNER,
+                                DIAG_REBUILDS, DIAG_STATUS, DIAG_STEP, OK, PAIR_OVERFLOW)
+
+
+@kernel
+def _deep_overlap(diag, pair_i, pair_j, k, step, n_pairs_io, n_pairs):
+    """Record a pair overlapping beyond the bound (the step's forces are computed, its
+    closing kick is not applied) and return the status."""
+    diag[DIAG_STATUS] = DEEP_OVERLAP
+    diag[DIAG_GRAIN] = pair_i[k]
+    diag[DIAG_PARTNER] = pair_j[k]
+    diag[DIAG_STEP] = step
+    n_pairs_io[0] = n_pairs
+    return DEEP_OVERLAP
 
 
 @kernel
@@ -34,7 +47,7 @@ def advance_frictionless(
         x, y, vx, vy, vdx, vdy, fx, fy, image_x, x_ref, y_ref, radius, inv_mass, is_large,
         n_mobile, predict, pair_i, pair_j, pair_shift, pair_rc2, pair_sig2, pair_frac, n_pairs_io,
         cell_of, cell_start, cell_fill, cell_items, disp_range,
-        period, top, use_top, use_base, gamma_n, gx, gy, dt, skin, small_radius, max_radius, max_step_fraction,
+        period, top, use_top, use_base, gamma_n, gx, gy, dt, skin, small_radius, max_radius, max_step_fraction, deep2,
         layer_width, n_layers, profile_stride, step0, sum_vx, count, count_large, area,
         n_profile_steps, n_steps, resume, diag):
     if n_steps <= 0:
@@ -71,8 +84,10 @@ def advance_frictionless(
             disp_range[1] = 0.0
         fx[:] = 0.0
         fy[:] = 0.0
-        frictionless_forces(x, y, vdx, vdy, pair_i, pair_j, n_pairs, pair_shift, pair_rc2,
-                            pair_sig2, gamma_n, fx, fy)
+        deep = frictionless_forces(x, y, vdx, vdy, pair_i, pair_j, n_pairs, pair_shift,
+                                   pair_rc2, pair_sig2, gamma_n, deep2, fx, fy)
+        if deep >= 0:
+            return _deep_overlap(diag, pair_i, pair_j, deep, step0 + s, n_pairs_io, n_pairs), s
         accumulate = n_layers > 0 and (step0 + s + 1) % profile_stride == 0
         more = s + 1 < n_steps
         kick_frictionless(vx, vy, fx, fy, inv_mass, n_mobile, gx, gy, half_dt, True, more,
@@ -100,7 +115,7 @@ def advance_frictional(
         inv_mass, inv_inertia, is_large, n_mobile, predict, pair_i, pair_j, pair_shift, pair_rc2,
         pair_sig2, pair_frac, n_pairs_io, cell_of, cell_start, cell_fill, cell_items, disp_range,
         period, top, use_top, use_base, gamma_n, gamma_s, mu, gx, gy, dt, skin, small_radius, max_radius,
-        max_step_fraction, layer_width, n_layers, profile_stride, step0,
+        max_step_fraction, deep2, layer_width, n_layers, profile_stride, step0,
         sum_vx, sum_omega, count, count_large, area, n_profile_steps, n_steps, resume, diag):
     if n_steps <= 0:
         return OK, 0
@@ -138,8 +153,11 @@ def advance_frictional(
         fx[:] = 0.0
         fy[:] = 0.0
         torque[:] = 0.0
-        frictional_forces(x, y, vdx, vdy, wd, pair_i, pair_j, n_pairs, pair_shift, pair_rc2,
-                          pair_sig2, pair_frac, gamma_n, gamma_s, mu, fx, fy, torque)
+        deep = frictional_forces(x, y, vdx, vdy, wd, pair_i, pair_j, n_pairs, pair_shift,
+                                 pair_rc2, pair_sig2, pair_frac, gamma_n, gamma_s, mu, deep2,
+                                 fx, fy, torque)
+        if deep >= 0:
+            return _deep_overlap(diag, pair_i, pair_j, deep, step0 + s, n_pairs_io, n_pairs), s
         accumulate = n_layers > 0 and (step0 + s + 1) % profile_stride == 0
         more = s + 1 < n_steps
         kick_frictional(vx, vy, omega, fx, fy, torque, inv_mass, inv_inertia, n_mobile, gx, gy,

@@ -9,7 +9,8 @@ continuous; the build wraps it).
 
 The frictionless variant (no transverse force, MODEL.md) has no angular arrays and no
 tangential arithmetic at all, so a scene without rotation pays nothing for it. Forces are
-accumulated into fx, fy (and torque), which the caller zeroes; fixed base disks receive
+accumulated into fx, fy (and torque), which the caller zeroes; the loops return the index
+of the last pair overlapping by more than the bound (r < sqrt(deep2) r_c), or -1; fixed base disks receive
 forces too (harmless: their inverse mass is zero) so the loop has no branch on them.
 """
 
@@ -21,15 +22,19 @@ from sim.kernels.pairs import repulsion_over_r, transverse_force
 
 @inline
 def frictionless_forces(x, y, vx, vy, pair_i, pair_j, n_pairs, pair_shift, pair_rc2, pair_sig2,
-                        gamma_n, fx, fy):
+                        gamma_n, deep2, fx, fy):
+    deep = -1
     for k in range(n_pairs):
         i = pair_i[k]
         j = pair_j[k]
         dx = x[i] - x[j] + pair_shift[k]
         dy = y[i] - y[j]
         r2 = dx * dx + dy * dy
-        if r2 >= pair_rc2[k]:
+        rc2 = pair_rc2[k]
+        if r2 >= rc2:
             continue
+        if r2 < deep2 * rc2:  # overlap beyond the bound (rare: a predictable branch)
+            deep = k
         inv_r2 = 1.0 / r2
         f_over_r = repulsion_over_r(inv_r2, pair_sig2[k])
         # normal damping -gamma_n (v_ij . rhat), as a multiple of r_ij / r
@@ -38,19 +43,24 @@ def frictionless_forces(x, y, vx, vy, pair_i, pair_j, n_pairs, pair_shift, pair_
         fy[i] += f_over_r * dy
         fx[j] -= f_over_r * dx
         fy[j] -= f_over_r * dy
+    return deep
 
 
 @inline
 def frictional_forces(x, y, vx, vy, omega, pair_i, pair_j, n_pairs, pair_shift, pair_rc2,
-                      pair_sig2, pair_frac, gamma_n, gamma_s, mu, fx, fy, torque):
+                      pair_sig2, pair_frac, gamma_n, gamma_s, mu, deep2, fx, fy, torque):
+    deep = -1
     for k in range(n_pairs):
         i = pair_i[k]
         j = pair_j[k]
         dx = x[i] - x[j] + pair_shift[k]
         dy = y[i] - y[j]
         r2 = dx * dx + dy * dy
-        if r2 >= pair_rc2[k]:
+        rc2 = pair_rc2[k]
+        if r2 >= rc2:
             continue
+        if r2 < deep2 * rc2:
+            deep = k
         r = math.sqrt(r2)
         inv_r = 1.0 / r
         nx = dx * inv_r
@@ -72,23 +82,26 @@ def frictional_forces(x, y, vx, vy, omega, pair_i, pair_j, n_pairs, pair_shift, 
         fy[j] -= gy
         torque[i] -= a_i * f_t
         torque[j] -= a_j * f_t
+    return deep
 
 
 @kernel
 def contact_forces_frictionless(x, y, vx, vy, pair_i, pair_j, n_pairs, pair_shift, pair_rc2,
-                                pair_sig2, gamma_n, fx, fy):
-    """Zero fx, fy and add all contact forces (for the first step and for tests)."""
+                                pair_sig2, gamma_n, fx, fy, deep2=0.0):
+    """Zero fx, fy and add all contact forces (for the first step and for tests); returns
+    the index of a pair overlapping beyond the bound (r**2 < deep2 * r_c**2), or -1."""
     fx[:] = 0.0
     fy[:] = 0.0
-    frictionless_forces(x, y, vx, vy, pair_i, pair_j, n_pairs, pair_shift, pair_rc2, pair_sig2,
-                        gamma_n, fx, fy)
+    return frictionless_forces(x, y, vx, vy, pair_i, pair_j, n_pairs, pair_shift, pair_rc2,
+                               pair_sig2, gamma_n, deep2, fx, fy)
 
 
 @kernel
 def contact_forces_frictional(x, y, vx, vy, omega, pair_i, pair_j, n_pairs, pair_shift, pair_rc2,
-                              pair_sig2, pair_frac, gamma_n, gamma_s, mu, fx, fy, torque):
+                              pair_sig2, pair_frac, gamma_n, gamma_s, mu, fx, fy, torque,
+                              deep2=0.0):
     fx[:] = 0.0
     fy[:] = 0.0
     torque[:] = 0.0
-    frictional_forces(x, y, vx, vy, omega, pair_i, pair_j, n_pairs, pair_shift, pair_rc2,
-                      pair_sig2, pair_frac, gamma_n, gamma_s, mu, fx, fy, torque)
+    return frictional_forces(x, y, vx, vy, omega, pair_i, pair_j, n_pairs, pair_shift, pair_rc2,
+                             pair_sig2, pair_frac, gamma_n, gamma_s, mu, deep2, fx, fy, torque)

@@ -13,9 +13,11 @@ at all times).
 
 Damping velocity. The damping forces of step k+1 are evaluated at x(t+dt) but the leapfrog
 only knows v(t+dt/2) there. Using it as is (``protocol.damping_velocity = "half_step"``,
-the two-part leapfrog as Rapaport's book codes it) lags by dt/2 and makes every damped
-contact FIRST order in dt; the default ``"predicted"`` damps with
-v(t+dt/2) + dt/2 a(t), which restores second order at no cost (tests/sim_tests).
+the default: the two-part leapfrog as Rapaport's book codes it) lags by dt/2, which makes
+an isolated damped contact first order in dt but keeps the damping stable up to
+gamma dt / m < 2. ``"predicted"`` damps with v(t+dt/2) + dt/2 a(t): second order in an
+isolated contact, stable only up to gamma dt / m < 1, which the dense flow at dt = 1e-3
+comes close to (README, "The model").
 """
 
 import math

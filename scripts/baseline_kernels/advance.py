@@ -1,0 +1,162 @@
+"""The compiled run loop: n leapfrog steps per call, Python woken only at output steps.
+
+Two variants built from the same inline pieces, chosen once at setup by `sim.engine`:
+``advance_frictional`` (spin, torques, transverse force) and ``advance_frictionless`` (none
+of those arrays or arithmetic).
+
+One step (kick-drift-kick, the two-part leapfrog of Rapaport's book):
+  1. v += dt/2 (f/m + g), omega += dt/2 tau/I        (f, tau from the previous step)
+  2. x += dt v; reflect at the top wall, check the grain is physical
+  3. rebuild the pair list (and wrap x) if the displacements since the last build require it
+  4. f, tau = contact forces at the new positions, with the half-step velocities of 1.
+  5. v += dt/2 (f/m + g), omega += dt/2 tau/I
+  6. every ``profile_stride`` steps: add the grains to the layer sums
+The damping forces see the velocity vd set in phase 1: v(t + dt/2) itself, or the second
+order estimate v(t + dt/2) + dt/2 a(t) of v(t + dt) (``predict``; see sim.kernels.integrate).
+Phases 5-6 of one step and phase 1 of the next run in one fused pass over the grains
+(`sim.kernels.integrate`); the arithmetic is the same, operation for operation.
+
+Returns (status, steps completed) and writes diagnostics into ``diag``. On PAIR_OVERFLOW
+the step is left after phase 2; call again with ``resume = True`` once the buffers are
+grown: the first step then starts at phase 3 with a rebuild.
+"""
+
+from baseline_kernels._jit import kernel
+from baseline_kernels.forces import frictional_forces, frictionless_forces
+from baseline_kernels.integrate import drift, kick_frictional, kick_frictionless
+from baseline_kernels.neighbors import build_pairs, store_reference
+from baseline_kernels.status import (DIAG_GRAIN, DIAG_PAIRS_NEEDED, DIAG_REBUILDS, DIAG_STATUS,
+                                DIAG_STEP, OK, PAIR_OVERFLOW)
+
+
+@kernel
+def advance_frictionless(
+        x, y, vx, vy, vdx, vdy, fx, fy, image_x, x_ref, y_ref, radius, inv_mass, is_large,
+        n_mobile, predict, pair_i, pair_j, pair_shift, pair_rc2, pair_sig2, pair_frac, n_pairs_io,
+        cell_of, cell_start, cell_fill, cell_items, disp_range,
+        period, top, use_top, use_base, gamma_n, gx, gy, dt, skin, small_radius, max_radius, max_step_fraction,
+        layer_width, n_layers, profile_stride, step0, sum_vx, count, count_large, area,
+        n_profile_steps, n_steps, resume, diag):
+    if n_steps <= 0:
+        return OK, 0
+    half_dt = 0.5 * dt
+    limit2 = 0.25 * skin * skin
+    has_fixed = x.size > n_mobile
+    n_pairs = n_pairs_io[0]
+    diag[DIAG_GRAIN] = -1
+    if not resume:  # open the first step
+        kick_frictionless(vx, vy, fx, fy, inv_mass, n_mobile, gx, gy, half_dt, False, True,
+                          False, y, radius, is_large, layer_width, n_layers,
+                          sum_vx, count, count_large, area, predict, vdx, vdy)
+        st = drift(x, y, vx, vy, image_x, x_ref, y_ref, radius, n_mobile, period, dt, top,
+                   use_top, use_base, max_step_fraction, has_fixed, disp_range, diag)
+        if st != OK:
+            diag[DIAG_STATUS] = st
+            diag[DIAG_STEP] = step0
+            return st, 0
+    for s in range(n_steps):
+        if resume and s == 0 or disp_range[0] ** 2 + disp_range[1] ** 2 > limit2:
+            n_pairs = build_pairs(x, y, image_x, radius, n_mobile, period, skin, small_radius, max_radius,
+                                  cell_of, cell_start, cell_fill, cell_items, pair_i, pair_j,
+                                  pair_shift, pair_rc2, pair_sig2, pair_frac)
+            diag[DIAG_REBUILDS] += 1
+            if n_pairs > pair_i.size:
+                diag[DIAG_STATUS] = PAIR_OVERFLOW
+                diag[DIAG_PAIRS_NEEDED] = n_pairs
+                diag[DIAG_STEP] = step0 + s
+                n_pairs_io[0] = 0
+                return PAIR_OVERFLOW, s
+            store_reference(x, y, image_x, x_ref, y_ref, n_mobile, period)
+            disp_range[0] = 0.0
+            disp_range[1] = 0.0
+        fx[:] = 0.0
+        fy[:] = 0.0
+        frictionless_forces(x, y, vdx, vdy, pair_i, pair_j, n_pairs, pair_shift, pair_rc2,
+                            pair_sig2, gamma_n, fx, fy)
+        accumulate = n_layers > 0 and (step0 + s + 1) % profile_stride == 0
+        more = s + 1 < n_steps
+        kick_frictionless(vx, vy, fx, fy, inv_mass, n_mobile, gx, gy, half_dt, True, more,
+                          accumulate, y, radius, is_large, layer_width, n_layers,
+                          sum_vx, count, count_large, area, predict, vdx, vdy)
+        if accumulate:
+            n_profile_steps[0] += 1
+        if not more:
+            break
+        st = drift(x, y, vx, vy, image_x, x_ref, y_ref, radius, n_mobile, period, dt, top,
+                   use_top, use_base, max_step_fraction, has_fixed, disp_range, diag)
+        if st != OK:
+            diag[DIAG_STATUS] = st
+            diag[DIAG_STEP] = step0 + s + 1
+            n_pairs_io[0] = n_pairs
+            return st, s + 1
+    n_pairs_io[0] = n_pairs
+    diag[DIAG_STATUS] = OK
+    return OK, n_steps
+
+
+@kernel
+def advance_frictional(
+        x, y, vx, vy, omega, vdx, vdy, wd, fx, fy, torque, image_x, x_ref, y_ref, radius,
+        inv_mass, inv_inertia, is_large, n_mobile, predict, pair_i, pair_j, pair_shift, pair_rc2,
+        pair_sig2, pair_frac, n_pairs_io, cell_of, cell_start, cell_fill, cell_items, disp_range,
+        period, top, use_top, use_base, gamma_n, gamma_s, mu, gx, gy, dt, skin, small_radius, max_radius,
+        max_step_fraction, layer_width, n_layers, profile_stride, step0,
+        sum_vx, sum_omega, count, count_large, area, n_profile_steps, n_steps, resume, diag):
+    if n_steps <= 0:
+        return OK, 0
+    half_dt = 0.5 * dt
+    limit2 = 0.25 * skin * skin
+    has_fixed = x.size > n_mobile
+    n_pairs = n_pairs_io[0]
+    diag[DIAG_GRAIN] = -1
+    if not resume:
+        kick_frictional(vx, vy, omega, fx, fy, torque, inv_mass, inv_inertia, n_mobile, gx, gy,
+                        half_dt, False, True, False, y, radius, is_large, layer_width,
+                        n_layers, sum_vx, sum_omega, count, count_large, area, predict,
+                        vdx, vdy, wd)
+        st = drift(x, y, vx, vy, image_x, x_ref, y_ref, radius, n_mobile, period, dt, top,
+                   use_top, use_base, max_step_fraction, has_fixed, disp_range, diag)
+        if st != OK:
+            diag[DIAG_STATUS] = st
+            diag[DIAG_STEP] = step0
+            return st, 0
+    for s in range(n_steps):
+        if resume and s == 0 or disp_range[0] ** 2 + disp_range[1] ** 2 > limit2:
+            n_pairs = build_pairs(x, y, image_x, radius, n_mobile, period, skin, small_radius, max_radius,
+                                  cell_of, cell_start, cell_fill, cell_items, pair_i, pair_j,
+                                  pair_shift, pair_rc2, pair_sig2, pair_frac)
+            diag[DIAG_REBUILDS] += 1
+            if n_pairs > pair_i.size:
+                diag[DIAG_STATUS] = PAIR_OVERFLOW
+                diag[DIAG_PAIRS_NEEDED] = n_pairs
+                diag[DIAG_STEP] = step0 + s
+                n_pairs_io[0] = 0
+                return PAIR_OVERFLOW, s
+            store_reference(x, y, image_x, x_ref, y_ref, n_mobile, period)
+            disp_range[0] = 0.0
+            disp_range[1] = 0.0
+        fx[:] = 0.0
+        fy[:] = 0.0
+        torque[:] = 0.0
+        frictional_forces(x, y, vdx, vdy, wd, pair_i, pair_j, n_pairs, pair_shift, pair_rc2,
+                          pair_sig2, pair_frac, gamma_n, gamma_s, mu, fx, fy, torque)
+        accumulate = n_layers > 0 and (step0 + s + 1) % profile_stride == 0
+        more = s + 1 < n_steps
+        kick_frictional(vx, vy, omega, fx, fy, torque, inv_mass, inv_inertia, n_mobile, gx, gy,
+                        half_dt, True, more, accumulate, y, radius, is_large, layer_width,
+                        n_layers, sum_vx, sum_omega, count, count_large, area, predict,
+                        vdx, vdy, wd)
+        if accumulate:
+            n_profile_steps[0] += 1
+        if not more:
+            break
+        st = drift(x, y, vx, vy, image_x, x_ref, y_ref, radius, n_mobile, period, dt, top,
+                   use_top, use_base, max_step_fraction, has_fixed, disp_range, diag)
+        if st != OK:
+            diag[DIAG_STATUS] = st
+            diag[DIAG_STEP] = step0 + s + 1
+            n_pairs_io[0] = n_pairs
+            return st, s + 1
+    n_pairs_io[0] = n_pairs
+    diag[DIAG_STATUS] = OK
+    return OK, n_steps

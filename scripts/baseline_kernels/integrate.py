@@ -1,0 +1,143 @@
+"""Leapfrog (kick-drift-kick) pieces with the boundaries, as passes over the mobile grains.
+
+Only the mobile grains (indices < n_mobile) are integrated; base disks never move. Between
+two force evaluations a grain needs the closing half kick of step k, its contribution to
+the layer profiles (full-step velocity), the opening half kick of step k+1, then the drift.
+The kicks, the profile sums and the damping velocities (below) are fused into one pass
+(`kick_*`); the drift is a second
+pass, kept separate because its rare branches (wall, checks) slow a fused loop down by an
+order of magnitude (measured: 55 ns against 4 ns a grain). The drift does not wrap x into
+the periodic box: the pair list stores each pair's periodic shift, so x stays continuous
+until the next neighbour build wraps it (x + image_x * period is the unwrapped position
+at all times).
+
+Damping velocity. The damping forces of step k+1 are evaluated at x(t+dt) but the leapfrog
+only knows v(t+dt/2) there. Using it as is (``protocol.damping_velocity = "half_step"``,
+the two-part leapfrog as Rapaport's book codes it) lags by dt/2 and makes every damped
+contact FIRST order in dt; the default ``"predicted"`` damps with
+v(t+dt/2) + dt/2 a(t), which restores second order at no cost (tests/sim_tests).
+"""
+
+import math
+
+import numpy as np
+
+from baseline_kernels._jit import helper
+from baseline_kernels.status import BELOW_BASE, NONFINITE, OK, TOO_FAST
+
+
+@helper
+def kick_frictionless(vx, vy, fx, fy, inv_mass, n_mobile, gx, gy, half_dt, finish, start_next,
+                      accumulate, y, radius, is_large, layer_width, n_layers,
+                      sum_vx, count, count_large, area, predict, vdx, vdy):
+    """finish: closing half kick; accumulate: add full-step values to the layer sums;
+    start_next: opening half kick of the next step (same f, so the same increment), and the
+    velocity the next force evaluation damps with, vd: with ``predict`` the estimate
+    v(t + dt) = v(t + dt/2) + dt/2 a(t) (second order), else v(t + dt/2) itself."""
+    for i in range(n_mobile):
+        ax = half_dt * (fx[i] * inv_mass[i] + gx)
+        ay = half_dt * (fy[i] * inv_mass[i] + gy)
+        if finish:
+            vx[i] += ax
+            vy[i] += ay
+        if accumulate:
+            layer = math.floor(y[i] / layer_width)
+            if 0 <= layer < n_layers:
+                sum_vx[layer] += vx[i]
+                count[layer] += 1.0
+                count_large[layer] += is_large[i]
+                area[layer] += math.pi * radius[i] * radius[i]
+        if start_next:
+            vx[i] += ax
+            vy[i] += ay
+            if predict:
+                vdx[i] = vx[i] + ax
+                vdy[i] = vy[i] + ay
+            else:
+                vdx[i] = vx[i]
+                vdy[i] = vy[i]
+
+
+@helper
+def kick_frictional(vx, vy, omega, fx, fy, torque, inv_mass, inv_inertia, n_mobile, gx, gy,
+                    half_dt, finish, start_next, accumulate, y, radius, is_large, layer_width,
+                    n_layers, sum_vx, sum_omega, count, count_large, area, predict, vdx, vdy,
+                    wd):
+    """As `kick_frictionless`, with the spin kicked alongside the velocity."""
+    for i in range(n_mobile):
+        ax = half_dt * (fx[i] * inv_mass[i] + gx)
+        ay = half_dt * (fy[i] * inv_mass[i] + gy)
+        aw = half_dt * torque[i] * inv_inertia[i]
+        if finish:
+            vx[i] += ax
+            vy[i] += ay
+            omega[i] += aw
+        if accumulate:
+            layer = math.floor(y[i] / layer_width)
+            if 0 <= layer < n_layers:
+                sum_vx[layer] += vx[i]
+                sum_omega[layer] += omega[i]
+                count[layer] += 1.0
+                count_large[layer] += is_large[i]
+                area[layer] += math.pi * radius[i] * radius[i]
+        if start_next:
+            vx[i] += ax
+            vy[i] += ay
+            omega[i] += aw
+            if predict:
+                vdx[i] = vx[i] + ax
+                vdy[i] = vy[i] + ay
+                wd[i] = omega[i] + aw
+            else:
+                vdx[i] = vx[i]
+                vdy[i] = vy[i]
+                wd[i] = omega[i]
+
+
+@helper
+def drift(x, y, vx, vy, image_x, x_ref, y_ref, radius, n_mobile, period, dt, top, use_top,
+          use_base, max_step_fraction, has_fixed, disp_range, diag):
+    """x += dt v with the top wall and the checks; returns a status bit (OK when all is well).
+
+    Also stores in disp_range the half range (x, y) of the displacements since the last
+    neighbour build, fixed base disks (displacement 0) included when has_fixed.
+    """
+    status = OK
+    lo_x = 0.0 if has_fixed else np.inf
+    hi_x = 0.0 if has_fixed else -np.inf
+    lo_y = lo_x
+    hi_y = hi_x
+    for i in range(n_mobile):
+        sx = dt * vx[i]
+        sy = dt * vy[i]
+        xi = x[i] + sx
+        yi = y[i] + sy
+        if not (math.isfinite(xi) and math.isfinite(yi)):
+            if status == OK:
+                status = NONFINITE
+                diag[1] = i
+            continue
+        lim = max_step_fraction * radius[i]
+        if sx * sx + sy * sy > lim * lim and status == OK:
+            status = TOO_FAST
+            diag[1] = i
+        if use_top:
+            ceiling = top - radius[i]
+            if yi > ceiling:
+                yi = 2.0 * ceiling - yi
+                if vy[i] > 0.0:
+                    vy[i] = -vy[i]
+        if use_base and yi < 0.0 and status == OK:
+            status = BELOW_BASE
+            diag[1] = i
+        x[i] = xi
+        y[i] = yi
+        dx = xi + image_x[i] * period - x_ref[i]
+        dy = yi - y_ref[i]
+        lo_x = min(lo_x, dx)
+        hi_x = max(hi_x, dx)
+        lo_y = min(lo_y, dy)
+        hi_y = max(hi_y, dy)
+    disp_range[0] = 0.5 * (hi_x - lo_x)
+    disp_range[1] = 0.5 * (hi_y - lo_y)
+    return status

@@ -1,0 +1,227 @@
+"""Cell list and Verlet pair list with a skin, periodic along x.
+
+A pair (i, j), i < j, is listed when r_ij < R_i + R_j + skin, so the list stays valid while
+every pair's separation has changed by less than the skin. A separation changes by at most
+|d_i - c| + |d_j - c| for ANY common vector c (d = displacement since the build), so with
+c the midpoint of the displacements' range (fixed base disks count, with d = 0), the list
+is rebuilt when the half range exceeds skin/2: in a sheared flow that is half as often as
+the usual "some grain moved skin/2" (the range is tracked in `sim.kernels.integrate`).
+The y extent of the cells follows the grains (cell rows beyond ``max_rows`` are clamped
+into the edge rows, which keeps the list exact because clamping never separates neighbours).
+Fixed base disks sit at indices >= n_mobile; base-base pairs are never listed. Pairs are
+stored as (min, max) index.
+"""
+
+import math
+
+from baseline_kernels._jit import inline, kernel
+from baseline_kernels.pairs import min_image, nearest_image
+
+SIGMA_PER_RADIUS = 2.0 * 2.0 ** (-1.0 / 6.0)  # sigma = 2**(-1/6) d = 2**(5/6) R
+
+
+@inline
+def _cell_row(y, y_lo, cell_h, n_rows):
+    r = int((y - y_lo) / cell_h)
+    if r < 0:
+        return 0
+    if r >= n_rows:
+        return n_rows - 1
+    return r
+
+
+@inline
+def _cell_col(x, cell_w, n_cols):
+    c = int(x / cell_w)
+    if c < 0:
+        return 0
+    if c >= n_cols:
+        return n_cols - 1
+    return c
+
+
+@inline
+def _store_pair(i, j, x, radius, period, n_pairs, pair_i, pair_j, pair_shift, pair_rc2,
+                pair_sig2, pair_frac):
+    a = min(i, j)
+    b = max(i, j)
+    pair_i[n_pairs] = a
+    pair_j[n_pairs] = b
+    d = x[a] - x[b]
+    pair_shift[n_pairs] = min_image(d, period) - d
+    rc = radius[a] + radius[b]
+    pair_rc2[n_pairs] = rc * rc
+    sig = SIGMA_PER_RADIUS * 0.5 * rc  # (sigma_i + sigma_j) / 2
+    pair_sig2[n_pairs] = sig * sig
+    pair_frac[n_pairs] = radius[a] / rc
+
+
+@inline
+def cell_width(period, skin, small_radius):
+    """Cell width for grains of radius <= small_radius (plain Python: the engine sizes its
+    buffers with it)."""
+    return period / max(int(period / (2.0 * small_radius + skin)), 1)
+
+
+@kernel
+def build_pairs(x, y, image_x, radius, n_mobile, period, skin, small_radius, max_radius,
+                cell_of, cell_start, cell_fill, cell_items, pair_i, pair_j,
+                pair_shift, pair_rc2, pair_sig2, pair_frac):
+    """Wrap x into [0, period), rebuild the pair list; returns the number of pairs found.
+
+    Two size classes keep the cells small: cells are as wide as the largest listed distance
+    between two grains of radius <= ``small_radius`` (2 R_s + skin). Small grains pair
+    among themselves through a half stencil (own cell, later items; four forward cells).
+    Each big grain (R > R_s, a few percent of the grains) pairs with every small grain and
+    with the big grains of higher index through a full stencil wide enough for its reach.
+    With D = 2 this visits a third of the candidates of one cell size for all.
+
+    Parameters
+    ----------
+    x, y : (n,) float64
+        Positions. x of the mobile grains is wrapped here (image_x counts the periods), and
+        only here: between builds it stays continuous, so that the stored shifts hold.
+    image_x : (n,) int64
+    radius : (n,) float64
+    n_mobile : int
+        Grains before this index move; the rest are fixed base disks.
+    small_radius, max_radius : float
+        The radius bound of the small class (>= every base disk), and the largest radius.
+    cell_of, cell_items : (n,) int64 scratch
+    cell_start, cell_fill : (max_cells + 1,) int64 scratch; the row count is capped to fit
+    pair_i, pair_j : (cap,) int64
+        Output. When more pairs exist than ``cap``, the count is still returned in full (the
+        caller grows the buffers and calls again) but only ``cap`` are stored.
+    pair_shift, pair_rc2, pair_sig2, pair_frac : (cap,) float64
+        Output, per pair: x_i - x_j + shift is the nearest-image separation; the squared
+        contact distance (R_i + R_j)**2; sigma_ij**2; R_i / (R_i + R_j).
+    """
+    n = x.size
+    for i in range(n_mobile):
+        if x[i] >= period or x[i] < 0.0:
+            k = int(math.floor(x[i] / period))
+            x[i] -= k * period
+            image_x[i] += k
+            if x[i] >= period:  # -tiny + period rounds to period
+                x[i] -= period
+                image_x[i] += 1
+    cell_w = cell_width(period, skin, small_radius)
+    n_cols = int(round(period / cell_w))
+    big_span = int(math.ceil((2.0 * max_radius + skin) / cell_w))
+    if max_radius <= small_radius:
+        big_span = 0
+    y_lo = y[0]
+    y_hi = y[0]
+    for i in range(n):
+        if y[i] < y_lo:
+            y_lo = y[i]
+        if y[i] > y_hi:
+            y_hi = y[i]
+    max_rows = (cell_start.size - 1) // n_cols
+    n_rows = int((y_hi - y_lo) / cell_w) + 1
+    if n_rows > max_rows:
+        n_rows = max_rows
+    n_cells = n_rows * n_cols
+
+    # counting sort of grains into cells
+    for c in range(n_cells + 1):
+        cell_start[c] = 0
+    for i in range(n):
+        c = _cell_row(y[i], y_lo, cell_w, n_rows) * n_cols + _cell_col(x[i], cell_w, n_cols)
+        cell_of[i] = c
+        cell_start[c + 1] += 1
+    for c in range(n_cells):
+        cell_start[c + 1] += cell_start[c]
+    for c in range(n_cells):
+        cell_fill[c] = cell_start[c]
+    for i in range(n):
+        c = cell_of[i]
+        cell_items[cell_fill[c]] = i
+        cell_fill[c] += 1
+
+    cap = pair_i.size
+    n_pairs = 0
+    # Cells are visited in order, which keeps the j accesses of consecutive pairs close.
+    for row in range(n_rows):
+        for col in range(n_cols):
+            cell = row * n_cols + col
+            for a in range(cell_start[cell], cell_start[cell + 1]):
+                i = cell_items[a]
+                xi = x[i]
+                yi = y[i]
+                ri = radius[i] + skin
+                i_base = i >= n_mobile
+                if radius[i] > small_radius:
+                    # big grain: full stencil, all small partners and higher-index big ones
+                    for r_o in range(max(row - big_span, 0), min(row + big_span + 1, n_rows)):
+                        for dc in range(-big_span, big_span + 1):
+                            c_o = (col + dc) % n_cols
+                            other = r_o * n_cols + c_o
+                            for b in range(cell_start[other], cell_start[other + 1]):
+                                j = cell_items[b]
+                                if j == i or (radius[j] > small_radius and j < i):
+                                    continue
+                                if i_base and j >= n_mobile:
+                                    continue
+                                dx = min_image(xi - x[j], period)
+                                dy = yi - y[j]
+                                cut = ri + radius[j]
+                                if dx * dx + dy * dy < cut * cut:
+                                    if n_pairs < cap:
+                                        _store_pair(i, j, x, radius, period, n_pairs, pair_i,
+                                                    pair_j, pair_shift, pair_rc2, pair_sig2,
+                                                    pair_frac)
+                                    n_pairs += 1
+                    continue
+                for nb in range(5):  # small grain: half stencil, small partners only
+                    if nb == 0:
+                        other = cell
+                        b0 = a + 1
+                    else:
+                        r_o = row + (0 if nb == 1 else 1)
+                        if r_o >= n_rows:
+                            continue
+                        c_o = col + (1 if nb == 1 else nb - 3)  # nb 2, 3, 4: col -1, 0, +1
+                        if c_o < 0:
+                            c_o += n_cols
+                        elif c_o >= n_cols:
+                            c_o -= n_cols
+                        other = r_o * n_cols + c_o
+                        b0 = cell_start[other]
+                    for b in range(b0, cell_start[other + 1]):
+                        j = cell_items[b]
+                        if (i_base and j >= n_mobile) or radius[j] > small_radius:
+                            continue
+                        dx = min_image(xi - x[j], period)
+                        dy = yi - y[j]
+                        cut = ri + radius[j]
+                        if dx * dx + dy * dy < cut * cut:
+                            if n_pairs < cap:
+                                _store_pair(i, j, x, radius, period, n_pairs, pair_i, pair_j,
+                                            pair_shift, pair_rc2, pair_sig2, pair_frac)
+                            n_pairs += 1
+    return n_pairs
+
+
+@kernel
+def brute_force_pairs(x, y, radius, n_mobile, period, skin):
+    """All listed pairs by the O(n^2) definition; for tests only."""
+    n = x.size
+    out = []
+    for i in range(n):
+        for j in range(i + 1, n):
+            if i >= n_mobile and j >= n_mobile:
+                continue
+            dx = nearest_image(x[i] - x[j], period)
+            dy = y[i] - y[j]
+            cut = radius[i] + radius[j] + skin
+            if dx * dx + dy * dy < cut * cut:
+                out.append((i, j))
+    return out
+
+
+@inline
+def store_reference(x, y, image_x, x_ref, y_ref, n_mobile, period):
+    for i in range(n_mobile):
+        x_ref[i] = x[i] + image_x[i] * period
+        y_ref[i] = y[i]

@@ -1,0 +1,11 @@
+"""Status bits a kernel returns; `sim.engine` turns them into exceptions or actions."""
+
+OK = 0
+PAIR_OVERFLOW = 1 << 0    # the pair buffer is full: grow it and resume (not an error)
+NONFINITE = 1 << 1        # a position or velocity became NaN or infinite
+TOO_FAST = 1 << 2         # a grain moved more than the allowed fraction of its radius in one step
+BELOW_BASE = 1 << 3       # a grain centre went below the base line (it passed through the base)
+
+# diag array layout (int64): what went wrong, where and when.
+DIAG_STATUS, DIAG_GRAIN, DIAG_STEP, DIAG_PAIRS_NEEDED, DIAG_REBUILDS = 0, 1, 2, 3, 4
+DIAG_SIZE = 5
