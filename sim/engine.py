@@ -75,6 +75,7 @@ class Engine:
         self._x_ref = np.zeros(self.state.n_mobile)
         self._y_ref = np.zeros(self.state.n_mobile)
         self._disp_range = np.zeros(2)  # half range of displacements since the build
+        self._grain_area = np.pi * self.state.radius ** 2  # for the area-fraction profile
         # velocities the damping forces see (sim.kernels.integrate); 0 for base disks
         self._predict = scene.protocol.damping_velocity == "predicted"
         self._vdx = self.state.vx.copy()
@@ -204,7 +205,7 @@ class Engine:
             status, done = advance_frictional(
                 s.x, s.y, s.vx, s.vy, s.omega, self._vdx, self._vdy, self._wd, s.fx, s.fy,
                 s.torque, s.image_x, self._x_ref, self._y_ref, s.radius, s.inv_mass,
-                s.inv_inertia, s.is_large, s.n_mobile, self._predict, *self._pair_arrays,
+                s.inv_inertia, s.is_large, self._grain_area, s.n_mobile, self._predict, *self._pair_arrays,
                 self._n_pairs, self._cell_of,
                 self._cell_start, self._cell_fill, self._cell_items, self._disp_range,
                 ch.length, ch.height, ch.top_wall, ch.base, c.gamma_n, c.gamma_s, c.mu,
@@ -215,7 +216,7 @@ class Engine:
         else:
             status, done = advance_frictionless(
                 s.x, s.y, s.vx, s.vy, self._vdx, self._vdy, s.fx, s.fy, s.image_x, self._x_ref,
-                self._y_ref, s.radius, s.inv_mass, s.is_large, s.n_mobile, self._predict,
+                self._y_ref, s.radius, s.inv_mass, s.is_large, self._grain_area, s.n_mobile, self._predict,
                 *self._pair_arrays, self._n_pairs, self._cell_of, self._cell_start, self._cell_fill,
                 self._cell_items, self._disp_range, ch.length, ch.height, ch.top_wall, ch.base, c.gamma_n,
                 self.gx, self.gy, sc.protocol.dt, sc.neighbor.skin, self.small_radius,

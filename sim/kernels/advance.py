@@ -44,7 +44,7 @@ def _deep_overlap(diag, pair_i, pair_j, k, step, n_pairs_io, n_pairs):
 
 @kernel
 def advance_frictionless(
-        x, y, vx, vy, vdx, vdy, fx, fy, image_x, x_ref, y_ref, radius, inv_mass, is_large,
+        x, y, vx, vy, vdx, vdy, fx, fy, image_x, x_ref, y_ref, radius, inv_mass, is_large, grain_area,
         n_mobile, predict, pair_i, pair_j, pair_shift, pair_rc2, pair_sig2, pair_frac, n_pairs_io,
         cell_of, cell_start, cell_fill, cell_items, disp_range,
         period, top, use_top, use_base, gamma_n, gx, gy, dt, skin, small_radius, max_radius, max_step_fraction, deep2,
@@ -53,13 +53,14 @@ def advance_frictionless(
     if n_steps <= 0:
         return OK, 0
     half_dt = 0.5 * dt
+    inv_layer_width = 1.0 / layer_width
     limit2 = 0.25 * skin * skin
     has_fixed = x.size > n_mobile
     n_pairs = n_pairs_io[0]
     diag[DIAG_GRAIN] = -1
     if not resume:  # open the first step
         kick_frictionless(vx, vy, fx, fy, inv_mass, n_mobile, gx, gy, half_dt, False, True,
-                          False, y, radius, is_large, layer_width, n_layers,
+                          False, y, grain_area, is_large, inv_layer_width, n_layers,
                           sum_vx, count, count_large, area, predict, vdx, vdy)
         st = drift(x, y, vx, vy, image_x, x_ref, y_ref, radius, n_mobile, period, dt, top,
                    use_top, use_base, max_step_fraction, has_fixed, disp_range, diag)
@@ -91,7 +92,7 @@ def advance_frictionless(
         accumulate = n_layers > 0 and (step0 + s + 1) % profile_stride == 0
         more = s + 1 < n_steps
         kick_frictionless(vx, vy, fx, fy, inv_mass, n_mobile, gx, gy, half_dt, True, more,
-                          accumulate, y, radius, is_large, layer_width, n_layers,
+                          accumulate, y, grain_area, is_large, inv_layer_width, n_layers,
                           sum_vx, count, count_large, area, predict, vdx, vdy)
         if accumulate:
             n_profile_steps[0] += 1
@@ -112,7 +113,7 @@ def advance_frictionless(
 @kernel
 def advance_frictional(
         x, y, vx, vy, omega, vdx, vdy, wd, fx, fy, torque, image_x, x_ref, y_ref, radius,
-        inv_mass, inv_inertia, is_large, n_mobile, predict, pair_i, pair_j, pair_shift, pair_rc2,
+        inv_mass, inv_inertia, is_large, grain_area, n_mobile, predict, pair_i, pair_j, pair_shift, pair_rc2,
         pair_sig2, pair_frac, n_pairs_io, cell_of, cell_start, cell_fill, cell_items, disp_range,
         period, top, use_top, use_base, gamma_n, gamma_s, mu, gx, gy, dt, skin, small_radius, max_radius,
         max_step_fraction, deep2, layer_width, n_layers, profile_stride, step0,
@@ -120,13 +121,14 @@ def advance_frictional(
     if n_steps <= 0:
         return OK, 0
     half_dt = 0.5 * dt
+    inv_layer_width = 1.0 / layer_width
     limit2 = 0.25 * skin * skin
     has_fixed = x.size > n_mobile
     n_pairs = n_pairs_io[0]
     diag[DIAG_GRAIN] = -1
     if not resume:
         kick_frictional(vx, vy, omega, fx, fy, torque, inv_mass, inv_inertia, n_mobile, gx, gy,
-                        half_dt, False, True, False, y, radius, is_large, layer_width,
+                        half_dt, False, True, False, y, grain_area, is_large, inv_layer_width,
                         n_layers, sum_vx, sum_omega, count, count_large, area, predict,
                         vdx, vdy, wd)
         st = drift(x, y, vx, vy, image_x, x_ref, y_ref, radius, n_mobile, period, dt, top,
@@ -161,7 +163,7 @@ def advance_frictional(
         accumulate = n_layers > 0 and (step0 + s + 1) % profile_stride == 0
         more = s + 1 < n_steps
         kick_frictional(vx, vy, omega, fx, fy, torque, inv_mass, inv_inertia, n_mobile, gx, gy,
-                        half_dt, True, more, accumulate, y, radius, is_large, layer_width,
+                        half_dt, True, more, accumulate, y, grain_area, is_large, inv_layer_width,
                         n_layers, sum_vx, sum_omega, count, count_large, area, predict,
                         vdx, vdy, wd)
         if accumulate:

@@ -30,7 +30,7 @@ from sim.kernels.status import BELOW_BASE, NONFINITE, OK, TOO_FAST
 
 @helper
 def kick_frictionless(vx, vy, fx, fy, inv_mass, n_mobile, gx, gy, half_dt, finish, start_next,
-                      accumulate, y, radius, is_large, layer_width, n_layers,
+                      accumulate, y, grain_area, is_large, inv_layer_width, n_layers,
                       sum_vx, count, count_large, area, predict, vdx, vdy):
     """finish: closing half kick; accumulate: add full-step values to the layer sums;
     start_next: opening half kick of the next step (same f, so the same increment), and the
@@ -42,13 +42,13 @@ def kick_frictionless(vx, vy, fx, fy, inv_mass, n_mobile, gx, gy, half_dt, finis
         if finish:
             vx[i] += ax
             vy[i] += ay
-        if accumulate:
-            layer = math.floor(y[i] / layer_width)
-            if 0 <= layer < n_layers:
+        if accumulate and y[i] >= 0.0:
+            layer = int(y[i] * inv_layer_width)  # y >= 0: truncation is floor
+            if layer < n_layers:
                 sum_vx[layer] += vx[i]
                 count[layer] += 1.0
                 count_large[layer] += is_large[i]
-                area[layer] += math.pi * radius[i] * radius[i]
+                area[layer] += grain_area[i]
         if start_next:
             vx[i] += ax
             vy[i] += ay
@@ -62,7 +62,7 @@ def kick_frictionless(vx, vy, fx, fy, inv_mass, n_mobile, gx, gy, half_dt, finis
 
 @helper
 def kick_frictional(vx, vy, omega, fx, fy, torque, inv_mass, inv_inertia, n_mobile, gx, gy,
-                    half_dt, finish, start_next, accumulate, y, radius, is_large, layer_width,
+                    half_dt, finish, start_next, accumulate, y, grain_area, is_large, inv_layer_width,
                     n_layers, sum_vx, sum_omega, count, count_large, area, predict, vdx, vdy,
                     wd):
     """As `kick_frictionless`, with the spin kicked alongside the velocity."""
@@ -74,14 +74,14 @@ def kick_frictional(vx, vy, omega, fx, fy, torque, inv_mass, inv_inertia, n_mobi
             vx[i] += ax
             vy[i] += ay
             omega[i] += aw
-        if accumulate:
-            layer = math.floor(y[i] / layer_width)
-            if 0 <= layer < n_layers:
+        if accumulate and y[i] >= 0.0:
+            layer = int(y[i] * inv_layer_width)  # y >= 0: truncation is floor
+            if layer < n_layers:
                 sum_vx[layer] += vx[i]
                 sum_omega[layer] += omega[i]
                 count[layer] += 1.0
                 count_large[layer] += is_large[i]
-                area[layer] += math.pi * radius[i] * radius[i]
+                area[layer] += grain_area[i]
         if start_next:
             vx[i] += ax
             vy[i] += ay
