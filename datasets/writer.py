@@ -4,6 +4,9 @@ A run is written to ``NAME.nc.part`` and renamed to ``NAME.nc`` by `RunWriter.cl
 file without the suffix is always a closed file. Measured behaviour this relies on is in
 DATA.md (crash safety): uncompressed NETCDF4 with explicit chunks keeps exactly the records
 up to the last `RunWriter.sync` through a SIGKILL.
+
+Also here: `truncated_copy` (a run file cut back to its first records and events, for
+resuming from a checkpoint) and `OutputLock` (one writer per output name).
 """
 
 from __future__ import annotations
@@ -19,6 +22,12 @@ import numpy as np
 from datasets import cf, schema
 
 PART_SUFFIX = ".part"
+LOCK_SUFFIX = ".lock"
+
+# Provenance attributes a caller may add besides schema.OPTIONAL_ATTRS: what is needed to
+# rerun a dataset exactly (sim.provenance fills them).
+PROVENANCE_ATTRS = ("software_commit", "python_version", "numpy_version", "numba_version",
+                    "netcdf4_version", "hdf5_version", "netcdf_library_version", "platform")
 
 # Chunk length of 1-D time series and of the event log. They are a few bytes a record, so
 # a long chunk keeps HDF5's chunk index short; syncing inside a chunk is safe because the
@@ -94,6 +103,23 @@ def _is_positive_int(value) -> bool:
 def part_path_for(path: str | os.PathLike) -> pathlib.Path:
     """The in-progress name of a run file: ``path`` + ``".part"``."""
     return pathlib.Path(os.fspath(path) + PART_SUFFIX)
+
+
+def _rename_no_clobber(src: pathlib.Path, dst: pathlib.Path) -> None:
+    """Rename `src` to `dst`; FileExistsError if `dst` exists (atomically where the file
+    system has hard links)."""
+    try:
+        os.link(src, dst)
+    except FileExistsError:
+        raise FileExistsError(f"{dst} appeared while this run was being created: another "
+                              f"writer of the same output?") from None
+    except OSError:  # no hard links here (FAT, some network file systems)
+        if dst.exists():
+            raise FileExistsError(f"{dst} appeared while this run was being created: another "
+                                  f"writer of the same output?") from None
+        os.replace(src, dst)
+        return
+    os.unlink(src)
 
 
 def _fsync_dir(directory: pathlib.Path) -> None:
@@ -186,15 +212,27 @@ class RunWriter:
                     f"remove it, continue it with RunWriter.reopen, or pass overwrite=True")
         global_attrs = _global_attributes(attrs, layout)
         final.parent.mkdir(parents=True, exist_ok=True)
-        # "x" (NC_NOCLOBBER) so two writers racing for one name cannot both succeed.
-        ds = netCDF4.Dataset(part, mode="w" if overwrite else "x", format="NETCDF4")
+        # The header is written under a scratch name and the file renamed to the .part
+        # once it is on disk: a kill while it is being defined leaves no .part at all
+        # (rather than one HDF5 cannot open). The open handle follows the rename. A second
+        # creator racing for the scratch name fails on HDF5's lock; os.link refuses to
+        # replace a .part another writer made meanwhile (NC_NOCLOBBER's guarantee).
+        scratch = pathlib.Path(os.fspath(part) + ".new")
+        ds = netCDF4.Dataset(scratch, mode="w", format="NETCDF4")
         try:
             _define(ds, layout, global_attrs)
             ds.sync()  # header on disk: a kill before the first record leaves a valid file
+            with open(scratch, "rb+") as fh:
+                os.fsync(fh.fileno())
+            if overwrite:
+                os.replace(scratch, part)
+            else:
+                _rename_no_clobber(scratch, part)
         except BaseException:
             ds.close()
-            part.unlink(missing_ok=True)
+            scratch.unlink(missing_ok=True)
             raise
+        _fsync_dir(part.parent)
         return cls(ds, layout, part, static_written=False)
 
     @classmethod
@@ -212,14 +250,7 @@ class RunWriter:
         try:
             if ds.getncattr("schema_name") != schema.SCHEMA_NAME:
                 raise ValueError(f"{part}: not a {schema.SCHEMA_NAME} file")
-            layout = RunLayout(
-                n_grain=len(ds.dimensions[schema.GRAIN]),
-                n_layer=len(ds.dimensions[schema.LAYER]),
-                n_base=len(ds.dimensions[schema.BASE]),
-                rotation=bool(ds.getncattr("rotation")),
-                grain_fields=tuple(f for f in schema.GRAIN_FIELDS if f in ds.variables),
-                chunk_records=ds["vx_layer"].chunking()[0],
-            )
+            layout = _layout_of(ds)
             ds.setncattr("run_status", schema.RUN_STATUS_RUNNING)
             n = len(ds.dimensions[schema.TIME])
         except BaseException:
@@ -388,6 +419,23 @@ class RunWriter:
         return self._n_records
 
     @property
+    def n_events(self) -> int:
+        """Number of entries in the event log (synced or not)."""
+        self._require_open()
+        return len(self._ds.dimensions[schema.EVENT])
+
+    def set_attributes(self, **attrs) -> None:
+        """Set or replace global attributes (``history`` is extended by one line)."""
+        self._require_open()
+        for key, value in attrs.items():
+            if key == "history":
+                value = cf.append_history(self._ds.getncattr("history")
+                                          if "history" in self._ds.ncattrs() else None, value)
+            else:
+                value = cf.coerce_attr(key, value)
+            self._ds.setncattr(key, value)
+
+    @property
     def part_path(self) -> pathlib.Path:
         """Path of the file while it is being written (``NAME.nc.part``)."""
         return self._part_path
@@ -426,6 +474,168 @@ class RunWriter:
         return f"RunWriter({str(self._part_path)!r}, {state})"
 
 
+# --- resuming: a copy holding the first records and events --------------------------
+
+
+def truncated_copy(source: str | os.PathLike, part_path: str | os.PathLike, *,
+                   n_records: int, n_events: int) -> pathlib.Path:
+    """Write the first `n_records` records and `n_events` events of the run file `source`
+    to the ``.part`` file `part_path`, with the same definitions and attributes.
+
+    netCDF cannot shrink an unlimited dimension, so a run resumed from a checkpoint taken
+    before its last records continues from such a copy. It is written as ``part_path +
+    ".tmp"``, fsynced and renamed over `part_path` (which may be `source` itself), so a crash
+    at any moment leaves either the old file or the complete copy.
+
+    Raises
+    ------
+    ValueError
+        If `source` holds fewer records or events than asked for, or is not a run file.
+    """
+    source, part = pathlib.Path(source), pathlib.Path(part_path)
+    if not part.name.endswith(PART_SUFFIX):
+        raise ValueError(f"{part}: the copy must be an unfinished run ({PART_SUFFIX} file)")
+    tmp = pathlib.Path(os.fspath(part) + ".tmp")
+    try:
+        _copy_prefix(source, tmp, n_records, n_events)
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, part)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    _fsync_dir(part.parent)
+    return part
+
+
+def _copy_prefix(source: pathlib.Path, tmp: pathlib.Path, n_records: int, n_events: int) -> None:
+    with netCDF4.Dataset(source, mode="r") as src:
+        if "schema_name" not in src.ncattrs() or src.getncattr("schema_name") != schema.SCHEMA_NAME:
+            raise ValueError(f"{source}: not a {schema.SCHEMA_NAME} file")
+        have_records = len(src.dimensions[schema.TIME])
+        have_events = len(src.dimensions[schema.EVENT])
+        if n_records > have_records or n_events > have_events:
+            raise ValueError(f"{source}: holds {have_records} records and {have_events} events, "
+                             f"fewer than the {n_records} and {n_events} asked for")
+        layout = _layout_of(src)
+        attrs = {k: src.getncattr(k) for k in src.ncattrs()}
+        dst = netCDF4.Dataset(tmp, mode="w", format="NETCDF4")
+        try:
+            _define(dst, layout, attrs)
+            # raw values both ways: masking would turn every NaN into the fill NaN, whose
+            # bits may differ from the NaN computed (the copy must be bit for bit)
+            src.set_auto_mask(False)
+            dst.set_auto_mask(False)
+            for var in layout.variables:
+                dims = var.dims
+                if dims and dims[0] == schema.TIME:
+                    rows = n_records
+                elif dims and dims[0] == schema.EVENT:
+                    rows = n_events
+                else:
+                    rows = None
+                if rows is None:
+                    if all(layout.size(d) for d in dims):  # not the empty unlimited base
+                        dst[var.name][:] = src[var.name][:]
+                elif var.dtype == "str":
+                    for i in range(rows):
+                        dst[var.name][i] = src[var.name][i]
+                elif rows:
+                    dst[var.name][:rows] = src[var.name][:rows]
+            dst.sync()
+        finally:
+            dst.close()
+
+
+def _layout_of(ds: netCDF4.Dataset) -> RunLayout:
+    return RunLayout(
+        n_grain=len(ds.dimensions[schema.GRAIN]),
+        n_layer=len(ds.dimensions[schema.LAYER]),
+        n_base=len(ds.dimensions[schema.BASE]),
+        rotation=bool(ds.getncattr("rotation")),
+        grain_fields=tuple(f for f in schema.GRAIN_FIELDS if f in ds.variables),
+        chunk_records=ds["vx_layer"].chunking()[0],
+    )
+
+
+# --- one writer per output -------------------------------------------------------------
+
+
+class OutputLockedError(RuntimeError):
+    """Another process is writing (or resuming) the same output."""
+
+
+class OutputLock:
+    """An exclusive advisory lock on one output name, held for the whole of a run.
+
+    A lock file ``NAME.nc.lock`` (holding the owner's pid) is locked with ``flock``; the
+    operating system releases it when its process ends, even by SIGKILL, so a stale lock
+    file never blocks a later run. Use as a context manager or `acquire` / `release`.
+    On systems without ``fcntl`` (Windows) the lock is a no-op.
+    """
+
+    def __init__(self, final_path: str | os.PathLike):
+        self.path = pathlib.Path(os.fspath(final_path) + LOCK_SUFFIX)
+        self._fd: int | None = None
+
+    def acquire(self) -> OutputLock:
+        try:
+            import fcntl
+        except ImportError:  # pragma: no cover - not POSIX
+            return self
+        while True:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                owner = _read_pid(fd)
+                os.close(fd)
+                who = f" (pid {owner})" if owner else ""
+                raise OutputLockedError(
+                    f"{self.path.name[: -len(LOCK_SUFFIX)]} is being written by another "
+                    f"process{who}; refusing to write it too (lock file {self.path})") from None
+            # The holder before us may have removed the file after we opened it: then our
+            # lock is on a dead inode, and we try again on the new file.
+            try:
+                same = os.fstat(fd).st_ino == os.stat(self.path).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            os.close(fd)
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        self._fd = fd
+        return self
+
+    def release(self) -> None:
+        if self._fd is None:
+            return
+        try:
+            self.path.unlink(missing_ok=True)  # while still holding it (see acquire)
+        finally:
+            os.close(self._fd)
+            self._fd = None
+
+    @property
+    def held(self) -> bool:
+        return self._fd is not None
+
+    def __enter__(self) -> OutputLock:
+        return self.acquire()
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+def _read_pid(fd: int) -> int | None:
+    try:
+        text = os.pread(fd, 32, 0).decode().strip()
+        return int(text) if text else None
+    except (OSError, ValueError):
+        return None
+
+
 # --- helpers --------------------------------------------------------------------------
 
 
@@ -460,7 +670,8 @@ def _global_attributes(attrs: dict, layout: RunLayout) -> dict:
                         f"{layout.rotation}")
     attrs.setdefault("rotation", layout.rotation)
     defaults = cf.global_defaults()
-    allowed = set(schema.REQUIRED_ATTRS) | set(schema.OPTIONAL_ATTRS) | set(defaults)
+    allowed = (set(schema.REQUIRED_ATTRS) | set(schema.OPTIONAL_ATTRS) | set(PROVENANCE_ATTRS)
+               | set(defaults))
     unknown = sorted(k for k in attrs
                      if k not in allowed and not k.startswith(schema.PARAM_PREFIX))
     if unknown:

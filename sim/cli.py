@@ -4,10 +4,15 @@
     sim-run --preset fig5 --out runs/fig5.nc
     sim-run --scene my.toml --set beta_deg=17 --set contact.mu=0.3 --steps 50000 --seed 7
     sim-run --list-presets
+    sim-run --resume runs/b20.nc                    # continue a killed or interrupted run
+    sim-run --from runs/b20.nc --out again.nc       # rerun a dataset's scene exactly
 
 Every problem of the scene is reported (one line each, naming the key and the allowed
 range) before any work starts; exit status 2 for bad input, 1 for a run that went unstable
-(its records are kept), 130 for an interrupted run (kept, marked "interrupted").
+(its records are kept), 130 for an interrupted run (kept, marked "interrupted"; resumable).
+
+The first Ctrl-C or SIGTERM stops the run at the end of the interval in progress, with a
+record and a checkpoint, so `--resume` loses nothing; a second one stops at once.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ import sys
 import time
 from pathlib import Path
 
+from sim.checkpoint import DEFAULT_CHECKPOINT_EVERY
 from sim.config import ConfigError, Scene, load_scene_data, merge, parse_assignment, scene_from_dict
 from sim.presets import list_presets, preset_data
 
@@ -38,15 +44,32 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override a scene value, e.g. --set beta_deg=17 or --set contact.mu=0.3")
     p.add_argument("--steps", type=str, help="measured steps after the tilt (protocol.steps)")
     p.add_argument("--seed", type=str, help="random seed (part of the scene)")
+    p.add_argument("--from", dest="from_dataset", metavar="DATASET",
+                   help="take the scene of an existing dataset (its scene_json) instead of a "
+                        "preset; --scene and --set apply on top")
+    p.add_argument("--resume", metavar="OUT",
+                   help="continue the killed, interrupted or failed run whose dataset is OUT "
+                        "(from its checkpoint OUT.ckpt); takes no scene options")
+    p.add_argument("--checkpoint-every", type=str, default=None, metavar="N",
+                   help="intervals (records) between checkpoints; 0: only at the start and "
+                        "after the first record (default %d)" % DEFAULT_CHECKPOINT_EVERY)
     p.add_argument("--force", action="store_true", help="overwrite an existing --out")
     p.add_argument("--show-scene", action="store_true", help="print the resolved scene as JSON and exit")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress output")
+    p.add_argument("--verbose", "-v", action="store_true",
+                   help="one line per event, record and checkpoint on stderr")
     return p
 
 
 def resolve_scene(args) -> Scene:
-    """Preset, then scene file, then --set / --steps / --seed; validated as a whole."""
-    data = preset_data(args.preset or DEFAULT_PRESET)
+    """Preset (or --from dataset), then scene file, then --set / --steps / --seed;
+    validated as a whole."""
+    if args.from_dataset:
+        if args.preset:
+            raise ConfigError(["--from and --preset both give the scene; use one"])
+        data = _scene_data_of_dataset(args.from_dataset)
+    else:
+        data = preset_data(args.preset or DEFAULT_PRESET)
     if args.scene:
         data = merge(data, load_scene_data(args.scene))
     problems = []
@@ -62,6 +85,74 @@ def resolve_scene(args) -> Scene:
     if args.seed is not None:
         data = merge(data, parse_assignment(f"seed={args.seed}"))
     return scene_from_dict(data)
+
+
+def _scene_data_of_dataset(path: str) -> dict:
+    """The scene data of a dataset for --from (checked in a subprocess first: a corrupt
+    file cannot hang or crash sim-run)."""
+    import json
+
+    from sim.checkpoint import RunFileProblem, run_file_info
+
+    try:
+        info = run_file_info(path)
+    except RunFileProblem as exc:
+        raise ConfigError([f"--from {exc.path}: {exc.reason}"]) from None
+    text = info.attrs.get("scene_json")
+    if not isinstance(text, str):
+        raise ConfigError([f"--from {path}: the file has no scene_json attribute (not written "
+                           f"by sim-run?)"])
+    try:
+        data = json.loads(text)
+    except ValueError as exc:
+        raise ConfigError([f"--from {path}: scene_json is not valid JSON: {exc}"]) from None
+    if not isinstance(data, dict):
+        raise ConfigError([f"--from {path}: scene_json is not a table of sections"])
+    from sim.provenance import differences
+
+    changed = differences(info.attrs)
+    if changed:
+        print(f"sim-run: warning: {path} was written by other software ({'; '.join(changed)}); "
+              "the rerun may differ from it", file=sys.stderr)
+    return data
+
+
+def _parse_checkpoint_every(text: str | None) -> int:
+    if text is None:
+        return DEFAULT_CHECKPOINT_EVERY
+    try:
+        value = int(text)
+    except ValueError:
+        raise ConfigError([f"--checkpoint-every = {text!r} must be an integer >= 0"]) from None
+    if value < 0:
+        raise ConfigError([f"--checkpoint-every = {value} must be an integer >= 0"])
+    return value
+
+
+def _check_space(scene: Scene, out: Path) -> None:
+    """Refuse a run whose dataset (estimated) cannot fit on its disk."""
+    import shutil
+
+    from sim.simulation import estimated_output_bytes
+
+    parent = out.parent if str(out.parent) else Path(".")
+    try:
+        free = shutil.disk_usage(parent).free
+    except OSError:
+        return
+    need = estimated_output_bytes(scene)
+    if need > free:
+        raise OSError(f"the run needs about {_size(need)} for {out} and its checkpoints, but "
+                      f"only {_size(free)} is free on {parent}; free some space or choose "
+                      f"another --out")
+
+
+def _size(n: float) -> str:
+    for unit in ("bytes", "kB", "MB", "GB", "TB"):
+        if n < 1000 or unit == "TB":
+            return f"{n:.0f} {unit}" if unit == "bytes" else f"{n:.1f} {unit}"
+        n /= 1000
+    return f"{n:.1f} TB"  # pragma: no cover
 
 
 def default_out(scene: Scene) -> Path:
@@ -92,6 +183,16 @@ def _check_output(out: Path, force: bool) -> bool:
     return force
 
 
+def _one_line(text) -> str:
+    """`text` with control characters (newlines in a key or a path) escaped: every error
+    stays one line."""
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in str(text))
+
+
+def _error(message) -> None:
+    print(f"sim-run: error: {_one_line(message)}", file=sys.stderr)
+
+
 class _Progress:
     """tqdm bar on a terminal; otherwise a plain line every 10% (for batch logs)."""
 
@@ -101,10 +202,13 @@ class _Progress:
         self.start = time.perf_counter()
         self.last_report = -1
         self.interactive = sys.stderr.isatty()
+        self.first: tuple[int, float] | None = None  # (step, time) of the first report
 
     def __call__(self, step: int, total: int) -> None:
         if self.quiet or total <= 0:
             return
+        if self.first is None:  # a resumed run starts late: rates count from here
+            self.first = (step, time.perf_counter())
         if self.interactive:
             if self.bar is None:
                 from tqdm import tqdm
@@ -116,86 +220,216 @@ class _Progress:
         decile = int(10 * step / total)
         if decile > self.last_report:
             self.last_report = decile
-            elapsed = time.perf_counter() - self.start
-            rate = step / elapsed if elapsed > 0 else math.nan
+            first_step, first_time = self.first
+            elapsed = time.perf_counter() - first_time
+            rate = (step - first_step) / elapsed if elapsed > 0 and step > first_step else math.nan
             eta = (total - step) / rate if rate > 0 else math.nan
-            print(f"sim-run: step {step}/{total} ({100 * step / total:.0f}%), {rate:.0f} steps/s, "
-                  f"ETA {eta:.0f} s", file=sys.stderr, flush=True)
+            speed = f"{rate:.0f} steps/s, ETA {eta:.0f} s" if math.isfinite(rate) else "starting"
+            print(f"sim-run: step {step}/{total} ({100 * step / total:.0f}%), {speed}",
+                  file=sys.stderr, flush=True)
 
     def close(self) -> None:
         if self.bar is not None:
             self.bar.close()
 
 
-def _terminate(signum, frame):  # SIGTERM stops like Ctrl-C: cleanly, marked interrupted
-    raise KeyboardInterrupt(f"signal {signum}")
+class _Signals:
+    """SIGINT / SIGTERM during a run: the first asks the run to stop at the end of the
+    interval in progress (record, checkpoint, run_status = interrupted); a second one
+    stops at once (KeyboardInterrupt)."""
+
+    def __init__(self, sim, quiet: bool):
+        self.sim, self.quiet = sim, quiet
+        self.previous = {}
+
+    def __enter__(self):
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self.previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc):
+        for sig, handler in self.previous.items():
+            signal.signal(sig, handler)
+
+    def _handle(self, signum, frame):
+        w = self.sim.writer
+        if w is not None and w.closed:  # the run has ended: the process is about to exit
+            return
+        if self.sim.stop_requested:
+            if self.sim.in_critical:  # never inside a write: the stop is moments away
+                return
+            raise KeyboardInterrupt(f"signal {signum}")
+        self.sim.request_stop(signum)
+        if not self.quiet:
+            print(f"\nsim-run: {signal.Signals(signum).name}: stopping after the interval in "
+                  "progress (again to stop at once)", file=sys.stderr, flush=True)
+
+
+_SCENE_OPTIONS = {"scene": "--scene", "preset": "--preset", "overrides": "--set",
+                  "steps": "--steps", "seed": "--seed", "from_dataset": "--from", "out": "--out",
+                  "force": "--force", "show_scene": "--show-scene"}
 
 
 def main(argv: list[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:  # before the run started (or after it ended)
+        print("\nsim-run: interrupted", file=sys.stderr)
+        return 130
+
+
+def _main(argv: list[str] | None) -> int:
     args = build_parser().parse_args(argv)
     if args.list_presets:
         for name, text in list_presets().items():
             print(f"{name:14s} {text}")
         return 0
     try:
-        scene = resolve_scene(args)
+        checkpoint_every = _parse_checkpoint_every(args.checkpoint_every)
+        if args.resume:
+            given = [flag for name, flag in _SCENE_OPTIONS.items() if getattr(args, name)]
+            if given:
+                raise ConfigError([f"--resume takes the scene and the output from the run "
+                                   f"itself; drop {', '.join(given)}"])
+            scene = None
+        else:
+            scene = resolve_scene(args)
     except ConfigError as exc:
         for line in exc.problems:
-            print(f"sim-run: error: {line}", file=sys.stderr)
+            _error(line)
+        return 2
+    except Exception as exc:  # a gap in the validation must not become a traceback
+        _error(f"cannot resolve the scene: {type(exc).__name__}: {exc}")
         return 2
     if args.show_scene:
         print(scene.to_json())
         return 0
-    out = Path(args.out) if args.out else default_out(scene)
-    try:
-        overwrite = _check_output(out, args.force)
-    except (FileExistsError, PermissionError) as exc:
-        print(f"sim-run: error: {exc}", file=sys.stderr)
-        return 2
 
     # Imported here so that --help, --list-presets and input errors stay instant.
-    from sim.engine import UnstableRunError
-    from sim.simulation import Simulation
+    from sim.simulation import AlreadyCompleteError, ResumeError, Simulation
 
     progress = _Progress(args.quiet)
+    log = (lambda msg: print(f"sim-run: {msg}", file=sys.stderr, flush=True)) if args.verbose \
+        else None
     command = "sim-run " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
-    sim = Simulation(scene, out, overwrite=overwrite, command_line=command, progress=progress)
-    previous = signal.signal(signal.SIGTERM, _terminate)
+    if args.resume:
+        out = Path(args.resume.removesuffix(".part"))
+        try:
+            sim = Simulation.resume(out, command_line=command, progress=progress, log=log,
+                                    checkpoint_every=checkpoint_every)
+        except AlreadyCompleteError as exc:
+            print(f"sim-run: {exc}", file=sys.stderr)
+            return 0
+        except ResumeError as exc:
+            _error(exc)
+            return 2
+        scene = sim.scene
+    else:
+        out = Path(args.out) if args.out else default_out(scene)
+        try:
+            overwrite = _check_output(out, args.force)
+            _check_space(scene, out)
+        except OSError as exc:  # exists, unwritable, too little space
+            _error(exc)
+            return 2
+        sim = Simulation(scene, out, overwrite=overwrite, command_line=command,
+                         progress=progress, log=log, checkpoint_every=checkpoint_every)
     start = time.perf_counter()
+    with _Signals(sim, args.quiet):  # until main returns: a late signal must not kill it
+        return _run(sim, args, scene, out, start)
+
+
+def _run(sim, args, scene, out: Path, start: float) -> int:
+    from datasets.writer import OutputLockedError
+    from sim.engine import UnstableRunError
+    from sim.simulation import AlreadyCompleteError, OutputError, ResumeError
+
+    progress = sim.progress
     try:
         path = sim.run()
-    except ValueError as exc:  # placement impossible, and similar setup problems
+    except OutputLockedError as exc:
         progress.close()
-        print(f"sim-run: error: {exc}", file=sys.stderr)
+        _error(exc)
+        return 2
+    except AlreadyCompleteError as exc:
+        progress.close()
+        print(f"sim-run: {exc}", file=sys.stderr)
+        return 0
+    except ResumeError as exc:
+        progress.close()
+        _error(exc)
+        return 2
+    except (ValueError, FileExistsError) as exc:  # placement impossible, a racing writer
+        progress.close()
+        _error(exc)
         return 2
     except UnstableRunError as exc:
         progress.close()
-        kept = sim.writer.n_records if sim.writer else 0
-        print(f"sim-run: {exc}\nsim-run: {kept} records were kept in {out} (run_status = failed)",
+        print(f"sim-run: {exc}\nsim-run: {_kept(sim, out)} (run_status = failed)",
               file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         progress.close()
-        kept = sim.writer.n_records if sim.writer else 0
-        print(f"\nsim-run: interrupted; {kept} records were kept in {out} (run_status = interrupted)",
-              file=sys.stderr)
+        print(f"\nsim-run: interrupted; {_kept(sim, out)} (run_status = interrupted); "
+              f"continue with: sim-run --resume {shlex.quote(str(out))}", file=sys.stderr)
         return 130
-    except OSError as exc:
+    except OutputError as exc:
         progress.close()
-        kept = sim.writer.n_records if sim.writer else 0
-        print(f"sim-run: error writing {out}: {exc}; {kept} records were synced before it",
+        _error(exc)
+        print(f"sim-run: {_kept_after_failure(sim, out)}; {_checkpoint_note(sim, out)}",
               file=sys.stderr)
         return 1
-    finally:
-        signal.signal(signal.SIGTERM, previous)
+    except OSError as exc:
+        progress.close()
+        _error(f"writing {out} failed: {exc}; {_kept(sim, out)}")
+        return 1
     progress.close()
     if not args.quiet:
         wall = time.perf_counter() - start
         steps = scene.protocol.settle_steps + scene.protocol.steps
+        if sim.resumed_from_step is not None:
+            steps -= sim.resumed_from_step
         n = sim.engine.state.n_mobile
-        print(f"sim-run: wrote {path} ({sim.writer.n_records} records, {steps} steps in {wall:.1f} s, "
-              f"{wall / max(steps, 1) / n * 1e9:.0f} ns per grain-step incl. setup)", file=sys.stderr)
+        how = f"resumed at step {sim.resumed_from_step}, " if sim.resumed_from_step is not None else ""
+        print(f"sim-run: wrote {path} ({sim.writer.n_records} records, {how}{steps} steps in "
+              f"{wall:.1f} s, {wall / max(steps, 1) / n * 1e9:.0f} ns per grain-step incl. setup)",
+              file=sys.stderr)
     return 0
+
+
+def _kept(sim, out: Path) -> str:
+    """Where the records of a stopped run are, and how many."""
+    kept = sim.records_synced
+    part = Path(str(out) + ".part")
+    where = out if out.exists() and not part.exists() else part if part.exists() else out
+    return f"{kept} record{'s were' if kept != 1 else ' was'} kept in {where}"
+
+
+def _kept_after_failure(sim, out: Path) -> str:
+    """As _kept, after a failed write: HDF5 may have left the dataset unreadable, so look
+    (in a child process)."""
+    from sim.checkpoint import RunFileProblem, run_file_info
+
+    part = Path(str(out) + ".part")
+    where = part if part.exists() else out
+    if not where.exists():
+        return "no dataset is left"
+    try:
+        info = run_file_info(where)
+    except RunFileProblem as exc:
+        return (f"{where} is unreadable after the failed write ({exc.reason}); --resume sets "
+                f"it aside and runs the scene again (the same result)")
+    n = info.n_records
+    return f"{n} record{'s are' if n != 1 else ' is'} readable in {where}"
+
+
+def _checkpoint_note(sim, out: Path) -> str:
+    if sim.checkpoint_records is None:
+        return "no checkpoint was written: run it again with --force once the cause is fixed"
+    n = sim.checkpoint_records
+    return (f"the checkpoint {sim.checkpoint_file} (step {sim.checkpoint_step}) covers {n} "
+            f"record{'s' if n != 1 else ''}: fix the cause (free space?) and continue with: "
+            f"sim-run --resume {shlex.quote(str(out))}")
 
 
 if __name__ == "__main__":

@@ -204,13 +204,15 @@ def _coerce(path: str, value, typ, problems: list[str]):
         if isinstance(value, bool):
             problems.append(f"{path} = {value!r} must be a number")
             return None
-        if isinstance(value, (int, float)):
-            return float(value)
-        if isinstance(value, str):
-            try:
+        try:
+            if isinstance(value, (int, float, str)):
                 return float(value)
-            except ValueError:
-                pass
+        except ValueError:
+            pass
+        except OverflowError:  # an integer beyond the float range (~1.8e308)
+            text = str(value)
+            problems.append(f"{path} = {text[:12]}... ({len(text)} digits) is too large for a number")
+            return None
         problems.append(f"{path} = {value!r} must be a number")
         return None
     if typ is str:
