@@ -15,6 +15,8 @@ from sim.build import base_positions, initial_grains
 from sim.config import Scene, stability_dt_limit
 from sim.kernels import status as st
 from sim.kernels.advance import advance_frictional, advance_frictionless
+from sim.kernels.integrate import (LAYER_AREA, LAYER_COUNT, LAYER_LARGE, LAYER_OMEGA, LAYER_VX,
+                                   N_LAYER_SUMS)
 from sim.kernels.forces import contact_forces_frictional, contact_forces_frictionless
 from sim.kernels.neighbors import build_pairs, cell_width
 from sim.kernels.observe import max_overlap, surface_height
@@ -28,6 +30,10 @@ MAX_STEP_FRACTION = 0.2
 # (dt = 1e-3 is then at the leapfrog's stability edge for unit grains); the paper's base case
 # peaks near 0.27 (the weight of a 30-grain column), g = 1000 on a 10-grain layer near 0.45.
 MAX_OVERLAP = 0.5
+# Grain indices held in arrays (pair list, cell items) are unsigned: Numba then drops the
+# negative-index wraparound test on every array access they index (measured: force loop
+# 9.55 -> 8.0 ns a pair). 32 bits hold any chute this machine can run.
+INDEX = np.uint32
 # Columns for the free-surface height (see datasets.schema: surface_height).
 SURFACE_COLUMN_WIDTH = 2.0
 
@@ -66,8 +72,8 @@ class Engine:
         rows = max(64, 2 * n // n_cols + 8)
         if ch.top_wall:
             rows = max(rows, int(ch.height / cell_w) + 8)
-        self._cell_of = np.zeros(n, np.int64)
-        self._cell_items = np.zeros(n, np.int64)
+        self._cell_of = np.zeros(n, INDEX)
+        self._cell_items = np.zeros(n, INDEX)
         self._cell_start = np.zeros(rows * n_cols + 1, np.int64)
         self._cell_fill = np.zeros(rows * n_cols + 1, np.int64)
         self._grow_pairs(4 * n)
@@ -78,16 +84,21 @@ class Engine:
         self._grain_area = np.pi * self.state.radius ** 2  # for the area-fraction profile
         # velocities the damping forces see (sim.kernels.integrate); 0 for base disks
         self._predict = scene.protocol.damping_velocity == "predicted"
-        self._vdx = self.state.vx.copy()
-        self._vdy = self.state.vy.copy()
-        self._wd = self.state.omega.copy() if self.rotating else None
+        if self._predict:
+            self._vdx = self.state.vx.copy()
+            self._vdy = self.state.vy.copy()
+            self._wd = self.state.omega.copy() if self.rotating else None
+        else:  # half_step damps with v itself: the same arrays, no copy to keep up to date
+            self._vdx, self._vdy, self._wd = self.state.vx, self.state.vy, self.state.omega
         # layer profile accumulators
         self.n_layers = max(int(math.ceil(ch.height / scene.output.layer_width)), 1)
-        self._sum_vx = np.zeros(self.n_layers)
-        self._sum_omega = np.zeros(self.n_layers) if self.rotating else None
-        self._count = np.zeros(self.n_layers)
-        self._count_large = np.zeros(self.n_layers)
-        self._area = np.zeros(self.n_layers)
+        # one row of sums a layer (sim.kernels.integrate.LAYER_*); the named columns are views
+        self._layer_sums = np.zeros((self.n_layers, N_LAYER_SUMS))
+        self._sum_vx = self._layer_sums[:, LAYER_VX]
+        self._sum_omega = self._layer_sums[:, LAYER_OMEGA] if self.rotating else None
+        self._count = self._layer_sums[:, LAYER_COUNT]
+        self._count_large = self._layer_sums[:, LAYER_LARGE]
+        self._area = self._layer_sums[:, LAYER_AREA]
         self._profile_steps = np.zeros(1, np.int64)
         self.accumulate_profiles = True
         self.set_gravity(tilted=scene.protocol.settle_steps == 0)
@@ -156,8 +167,8 @@ class Engine:
 
     def _grow_pairs(self, needed: int) -> None:
         cap = int(needed * 1.5) + 64
-        self._pair_i = np.zeros(cap, np.int64)
-        self._pair_j = np.zeros(cap, np.int64)
+        self._pair_i = np.zeros(cap, INDEX)
+        self._pair_j = np.zeros(cap, INDEX)
         # per-pair constants of the force loop (see sim.kernels.forces)
         self._pair_shift, self._pair_rc2, self._pair_sig2, self._pair_frac = (
             np.zeros(cap) for _ in range(4))
@@ -211,8 +222,8 @@ class Engine:
                 ch.length, ch.height, ch.top_wall, ch.base, c.gamma_n, c.gamma_s, c.mu,
                 self.gx, self.gy, sc.protocol.dt, sc.neighbor.skin, self.small_radius,
                 self.max_radius,
-                MAX_STEP_FRACTION, self._deep2, *common_tail, self._sum_vx, self._sum_omega, self._count,
-                self._count_large, self._area, self._profile_steps, n_steps, resume, self._diag)
+                MAX_STEP_FRACTION, self._deep2, *common_tail, self._layer_sums,
+                self._profile_steps, n_steps, resume, self._diag)
         else:
             status, done = advance_frictionless(
                 s.x, s.y, s.vx, s.vy, self._vdx, self._vdy, s.fx, s.fy, s.image_x, self._x_ref,
@@ -221,8 +232,8 @@ class Engine:
                 self._cell_items, self._disp_range, ch.length, ch.height, ch.top_wall, ch.base, c.gamma_n,
                 self.gx, self.gy, sc.protocol.dt, sc.neighbor.skin, self.small_radius,
                 self.max_radius,
-                MAX_STEP_FRACTION, self._deep2, *common_tail, self._sum_vx, self._count, self._count_large,
-                self._area, self._profile_steps, n_steps, resume, self._diag)
+                MAX_STEP_FRACTION, self._deep2, *common_tail, self._layer_sums,
+                self._profile_steps, n_steps, resume, self._diag)
         self.rebuilds += int(self._diag[st.DIAG_REBUILDS])
         return status, done
 
@@ -292,9 +303,7 @@ class Engine:
             }
             if self.rotating:
                 out["omega_layer"] = self._sum_omega / self._count
-        for a in (self._sum_vx, self._sum_omega, self._count, self._count_large, self._area):
-            if a is not None:
-                a[:] = 0.0
+        self._layer_sums[:] = 0.0
         self._profile_steps[0] = 0
         return out
 

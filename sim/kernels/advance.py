@@ -48,7 +48,7 @@ def advance_frictionless(
         n_mobile, predict, pair_i, pair_j, pair_shift, pair_rc2, pair_sig2, pair_frac, n_pairs_io,
         cell_of, cell_start, cell_fill, cell_items, disp_range,
         period, top, use_top, use_base, gamma_n, gx, gy, dt, skin, small_radius, max_radius, max_step_fraction, deep2,
-        layer_width, n_layers, profile_stride, step0, sum_vx, count, count_large, area,
+        layer_width, n_layers, profile_stride, step0, layer_sums,
         n_profile_steps, n_steps, resume, diag):
     if n_steps <= 0:
         return OK, 0
@@ -61,7 +61,7 @@ def advance_frictionless(
     if not resume:  # open the first step
         kick_frictionless(vx, vy, fx, fy, inv_mass, n_mobile, gx, gy, half_dt, False, True,
                           False, y, grain_area, is_large, inv_layer_width, n_layers,
-                          sum_vx, count, count_large, area, predict, vdx, vdy)
+                          layer_sums, predict, vdx, vdy)
         st = drift(x, y, vx, vy, image_x, x_ref, y_ref, radius, n_mobile, period, dt, top,
                    use_top, use_base, max_step_fraction, has_fixed, disp_range, diag)
         if st != OK:
@@ -83,8 +83,9 @@ def advance_frictionless(
             store_reference(x, y, image_x, x_ref, y_ref, n_mobile, period)
             disp_range[0] = 0.0
             disp_range[1] = 0.0
-        fx[:] = 0.0
-        fy[:] = 0.0
+        for b in range(n_mobile, x.size):  # base disks; the mobile f was zeroed by the kick
+            fx[b] = 0.0
+            fy[b] = 0.0
         deep = frictionless_forces(x, y, vdx, vdy, pair_i, pair_j, n_pairs, pair_shift,
                                    pair_rc2, pair_sig2, gamma_n, deep2, fx, fy)
         if deep >= 0:
@@ -93,7 +94,7 @@ def advance_frictionless(
         more = s + 1 < n_steps
         kick_frictionless(vx, vy, fx, fy, inv_mass, n_mobile, gx, gy, half_dt, True, more,
                           accumulate, y, grain_area, is_large, inv_layer_width, n_layers,
-                          sum_vx, count, count_large, area, predict, vdx, vdy)
+                          layer_sums, predict, vdx, vdy)
         if accumulate:
             n_profile_steps[0] += 1
         if not more:
@@ -117,7 +118,7 @@ def advance_frictional(
         pair_sig2, pair_frac, n_pairs_io, cell_of, cell_start, cell_fill, cell_items, disp_range,
         period, top, use_top, use_base, gamma_n, gamma_s, mu, gx, gy, dt, skin, small_radius, max_radius,
         max_step_fraction, deep2, layer_width, n_layers, profile_stride, step0,
-        sum_vx, sum_omega, count, count_large, area, n_profile_steps, n_steps, resume, diag):
+        layer_sums, n_profile_steps, n_steps, resume, diag):
     if n_steps <= 0:
         return OK, 0
     half_dt = 0.5 * dt
@@ -129,7 +130,7 @@ def advance_frictional(
     if not resume:
         kick_frictional(vx, vy, omega, fx, fy, torque, inv_mass, inv_inertia, n_mobile, gx, gy,
                         half_dt, False, True, False, y, grain_area, is_large, inv_layer_width,
-                        n_layers, sum_vx, sum_omega, count, count_large, area, predict,
+                        n_layers, layer_sums, predict,
                         vdx, vdy, wd)
         st = drift(x, y, vx, vy, image_x, x_ref, y_ref, radius, n_mobile, period, dt, top,
                    use_top, use_base, max_step_fraction, has_fixed, disp_range, diag)
@@ -152,9 +153,10 @@ def advance_frictional(
             store_reference(x, y, image_x, x_ref, y_ref, n_mobile, period)
             disp_range[0] = 0.0
             disp_range[1] = 0.0
-        fx[:] = 0.0
-        fy[:] = 0.0
-        torque[:] = 0.0
+        for b in range(n_mobile, x.size):  # base disks; the mobile f was zeroed by the kick
+            fx[b] = 0.0
+            fy[b] = 0.0
+            torque[b] = 0.0
         deep = frictional_forces(x, y, vdx, vdy, wd, pair_i, pair_j, n_pairs, pair_shift,
                                  pair_rc2, pair_sig2, pair_frac, gamma_n, gamma_s, mu, deep2,
                                  fx, fy, torque)
@@ -164,7 +166,7 @@ def advance_frictional(
         more = s + 1 < n_steps
         kick_frictional(vx, vy, omega, fx, fy, torque, inv_mass, inv_inertia, n_mobile, gx, gy,
                         half_dt, True, more, accumulate, y, grain_area, is_large, inv_layer_width,
-                        n_layers, sum_vx, sum_omega, count, count_large, area, predict,
+                        n_layers, layer_sums, predict,
                         vdx, vdy, wd)
         if accumulate:
             n_profile_steps[0] += 1

@@ -27,15 +27,22 @@ import numpy as np
 from sim.kernels._jit import helper
 from sim.kernels.status import BELOW_BASE, NONFINITE, OK, TOO_FAST
 
+# Columns of the (n_layers, 5) profile accumulator: sums of vx and omega, grain count,
+# large-grain count, grain area, over the accumulated steps.
+LAYER_VX, LAYER_OMEGA, LAYER_COUNT, LAYER_LARGE, LAYER_AREA = 0, 1, 2, 3, 4
+N_LAYER_SUMS = 5
+
 
 @helper
 def kick_frictionless(vx, vy, fx, fy, inv_mass, n_mobile, gx, gy, half_dt, finish, start_next,
                       accumulate, y, grain_area, is_large, inv_layer_width, n_layers,
-                      sum_vx, count, count_large, area, predict, vdx, vdy):
+                      layer_sums, predict, vdx, vdy):
     """finish: closing half kick; accumulate: add full-step values to the layer sums;
-    start_next: opening half kick of the next step (same f, so the same increment), and the
-    velocity the next force evaluation damps with, vd: with ``predict`` the estimate
-    v(t + dt) = v(t + dt/2) + dt/2 a(t) (second order), else v(t + dt/2) itself."""
+    start_next: opening half kick of the next step (same f, so the same increment), the
+    velocity the next force evaluation damps with, vd (with ``predict`` the estimate
+    v(t + dt) = v(t + dt/2) + dt/2 a(t); without, vd is v itself: the caller passes the
+    velocity arrays as vd), and f zeroed for that evaluation (the base disks' entries are
+    zeroed by the caller)."""
     for i in range(n_mobile):
         ax = half_dt * (fx[i] * inv_mass[i] + gx)
         ay = half_dt * (fy[i] * inv_mass[i] + gy)
@@ -44,27 +51,25 @@ def kick_frictionless(vx, vy, fx, fy, inv_mass, n_mobile, gx, gy, half_dt, finis
             vy[i] += ay
         if accumulate and y[i] >= 0.0:
             layer = int(y[i] * inv_layer_width)  # y >= 0: truncation is floor
-            if layer < n_layers:
-                sum_vx[layer] += vx[i]
-                count[layer] += 1.0
-                count_large[layer] += is_large[i]
-                area[layer] += grain_area[i]
+            if layer < n_layers:  # one row of 5 sums a layer: one cache line to update
+                layer_sums[layer, LAYER_VX] += vx[i]
+                layer_sums[layer, LAYER_COUNT] += 1.0
+                layer_sums[layer, LAYER_LARGE] += is_large[i]
+                layer_sums[layer, LAYER_AREA] += grain_area[i]
         if start_next:
             vx[i] += ax
             vy[i] += ay
-            if predict:
+            if predict:  # otherwise vdx, vdy ARE vx, vy (the engine passes the same arrays)
                 vdx[i] = vx[i] + ax
                 vdy[i] = vy[i] + ay
-            else:
-                vdx[i] = vx[i]
-                vdy[i] = vy[i]
+            fx[i] = 0.0  # f is spent: zero it for the next evaluation (saves a pass)
+            fy[i] = 0.0
 
 
 @helper
 def kick_frictional(vx, vy, omega, fx, fy, torque, inv_mass, inv_inertia, n_mobile, gx, gy,
                     half_dt, finish, start_next, accumulate, y, grain_area, is_large, inv_layer_width,
-                    n_layers, sum_vx, sum_omega, count, count_large, area, predict, vdx, vdy,
-                    wd):
+                    n_layers, layer_sums, predict, vdx, vdy, wd):
     """As `kick_frictionless`, with the spin kicked alongside the velocity."""
     for i in range(n_mobile):
         ax = half_dt * (fx[i] * inv_mass[i] + gx)
@@ -77,23 +82,22 @@ def kick_frictional(vx, vy, omega, fx, fy, torque, inv_mass, inv_inertia, n_mobi
         if accumulate and y[i] >= 0.0:
             layer = int(y[i] * inv_layer_width)  # y >= 0: truncation is floor
             if layer < n_layers:
-                sum_vx[layer] += vx[i]
-                sum_omega[layer] += omega[i]
-                count[layer] += 1.0
-                count_large[layer] += is_large[i]
-                area[layer] += grain_area[i]
+                layer_sums[layer, LAYER_VX] += vx[i]
+                layer_sums[layer, LAYER_OMEGA] += omega[i]
+                layer_sums[layer, LAYER_COUNT] += 1.0
+                layer_sums[layer, LAYER_LARGE] += is_large[i]
+                layer_sums[layer, LAYER_AREA] += grain_area[i]
         if start_next:
             vx[i] += ax
             vy[i] += ay
             omega[i] += aw
-            if predict:
+            if predict:  # otherwise vdx, vdy, wd ARE vx, vy, omega
                 vdx[i] = vx[i] + ax
                 vdy[i] = vy[i] + ay
                 wd[i] = omega[i] + aw
-            else:
-                vdx[i] = vx[i]
-                vdy[i] = vy[i]
-                wd[i] = omega[i]
+            fx[i] = 0.0
+            fy[i] = 0.0
+            torque[i] = 0.0
 
 
 @helper
