@@ -11,39 +11,7 @@ import pathlib
 import xarray as xr
 
 from datasets.errors import RunFileError
-
-# File signatures (magic numbers) of the formats netCDF4-python reads.
-_NETCDF3_MAGIC = (b"CDF\x01", b"CDF\x02", b"CDF\x05")
-_HDF5_MAGIC = b"\x89HDF\r\n\x1a\n"
-# HDF5 allows a user block before the superblock; the superblock then starts at 512,
-# 1024, 2048, ... bytes (HDF5 file format specification, "Format Signature").
-_HDF5_OFFSETS = (0, 512, 1024, 2048, 4096, 8192)
-
-
-def unusable_reason(path: pathlib.Path) -> str | None:
-    """Why `path` cannot be a netCDF file (missing, empty, wrong signature), else None.
-
-    Cheap checks done before the HDF5 library sees the file, so the common cases get a
-    precise message instead of ``NetCDF: Unknown file format``.
-    """
-    if not path.exists():
-        return "no such file"
-    if not path.is_file():
-        return "not a regular file"
-    size = path.stat().st_size
-    if size == 0:
-        return "empty file (0 bytes): the writer never wrote its header"
-    with open(path, "rb") as fh:
-        head = fh.read(8)
-        if head[:4] in _NETCDF3_MAGIC or head == _HDF5_MAGIC:
-            return None
-        for offset in _HDF5_OFFSETS[1:]:
-            if offset + 8 > size:
-                break
-            fh.seek(offset)
-            if fh.read(8) == _HDF5_MAGIC:
-                return None
-    return f"not a netCDF file (it starts with {head!r})"
+from datasets.fileio import unusable_reason
 
 
 def open_dataset(path: str | os.PathLike, *, chunks=None) -> xr.Dataset:

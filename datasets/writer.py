@@ -20,6 +20,7 @@ import netCDF4
 import numpy as np
 
 from datasets import cf, schema
+from datasets.fileio import fsync_dir
 
 PART_SUFFIX = ".part"
 LOCK_SUFFIX = ".lock"
@@ -122,20 +123,6 @@ def _rename_no_clobber(src: pathlib.Path, dst: pathlib.Path) -> None:
     os.unlink(src)
 
 
-def _fsync_dir(directory: pathlib.Path) -> None:
-    # Makes the rename itself durable; not possible on every platform (e.g. Windows).
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
 class RunWriter:
     """Append-only writer of one run file.
 
@@ -232,7 +219,7 @@ class RunWriter:
             ds.close()
             scratch.unlink(missing_ok=True)
             raise
-        _fsync_dir(part.parent)
+        fsync_dir(part.parent)
         return cls(ds, layout, part, static_written=False)
 
     @classmethod
@@ -408,7 +395,7 @@ class RunWriter:
             self._closed = True
             self._ds.close()
         os.replace(self._part_path, self._final_path)
-        _fsync_dir(self._final_path.parent)
+        fsync_dir(self._final_path.parent)
         return self._final_path
 
     # --- state ------------------------------------------------------------------------
@@ -504,7 +491,7 @@ def truncated_copy(source: str | os.PathLike, part_path: str | os.PathLike, *,
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
-    _fsync_dir(part.parent)
+    fsync_dir(part.parent)
     return part
 
 

@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from datasets.fileio import fsync_dir
+
 CHECKPOINT_SUFFIX = ".ckpt"
 # Intervals (records, or settling intervals) between checkpoints. A checkpoint of the base
 # scene is about 1 MB and takes a few ms; resuming repeats at most this many intervals.
@@ -94,7 +96,7 @@ def write_checkpoint(path: str | os.PathLike, arrays: dict[str, np.ndarray], met
         except OSError:
             pass
         raise
-    _fsync_dir(path.parent)
+    fsync_dir(path.parent)
     return size
 
 
@@ -132,19 +134,6 @@ def remove_checkpoint(path: str | os.PathLike) -> None:
             p.unlink(missing_ok=True)
         except OSError:
             pass
-
-
-def _fsync_dir(directory: Path) -> None:
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 # --- reading what a run file says about itself, without risking the caller -----------

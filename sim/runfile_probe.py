@@ -22,10 +22,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-# Signatures of the formats netCDF4 reads (as datasets._files, which imports xarray).
-_NETCDF3_MAGIC = (b"CDF\x01", b"CDF\x02", b"CDF\x05")
-_HDF5_MAGIC = b"\x89HDF\r\n\x1a\n"
-_HDF5_OFFSETS = (0, 512, 1024, 2048, 4096, 8192)
+from datasets.fileio import unusable_reason
 
 UNREADABLE, LOCKED, FOREIGN, STOPPED = "unreadable", "locked", "foreign", "stopped"
 # Signals by which a reader dies when the file broke it; any other signal stopped it from
@@ -109,27 +106,6 @@ def _die_with_parent() -> None:
 # --- child side --------------------------------------------------------------------------
 
 
-def _unusable(path: Path) -> str | None:
-    if not path.exists():
-        return "no such file"
-    if not path.is_file():
-        return "not a regular file"
-    size = path.stat().st_size
-    if size == 0:
-        return "empty file (0 bytes): the writer never wrote its header"
-    with open(path, "rb") as fh:
-        head = fh.read(8)
-        if head[:4] in _NETCDF3_MAGIC or head == _HDF5_MAGIC:
-            return None
-        for offset in _HDF5_OFFSETS[1:]:
-            if offset + 8 > size:
-                break
-            fh.seek(offset)
-            if fh.read(8) == _HDF5_MAGIC:
-                return None
-    return f"not a netCDF file (it starts with {head!r})"
-
-
 def _locked(path: Path) -> bool:
     try:
         import fcntl
@@ -168,7 +144,7 @@ def _info(path: Path) -> dict:
 
     from datasets import schema
 
-    reason = _unusable(path)
+    reason = unusable_reason(path)
     if reason:
         return {"error": reason, "kind": UNREADABLE}
     try:
