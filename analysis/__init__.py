@@ -10,6 +10,14 @@ Modules: `profiles` (Figs. 12, 13), `segregation` (Figs. 1-4, 7-10, segregation 
 answers), `cli` (``chute-analyze``).
 """
 
+import datasets as _datasets
+
+if not getattr(_datasets, "__chute_contract__", False):  # pragma: no cover - environment error
+    raise ImportError(
+        f"'datasets' resolves to {getattr(_datasets, '__file__', '?')}, which is not this "
+        "project's run-dataset package (Hugging Face's 'datasets' has the same name). Install "
+        "chute-segregation in its own virtual environment.")
+
 from analysis.ensemble import as_runs, mean_and_sem, over_runs
 from analysis.errors import AnalysisError
 from analysis.fits import fit_data, linear_fit, power_law, rise_rate, sqrt_law
@@ -26,7 +34,7 @@ from analysis.segregation import (
     speed_vs_height,
     time_series,
 )
-from datasets.reader import open_run, open_runs
+from datasets.reader import open_run, open_runs  # noqa: E402
 
 __all__ = [
     "AnalysisError", "animate", "as_runs", "completion_time", "fit_data", "over_runs",
