@@ -54,3 +54,21 @@ def test_our_datasets_package_is_imported_not_a_namesake():
     assert getattr(datasets, "__chute_contract__", False)
     assert Path(datasets.__file__).resolve().parent == ROOT / "datasets"
     assert Path(analysis.__file__).resolve().parent == ROOT / "analysis"
+
+
+@pytest.mark.parametrize("package", ["sim", "analysis"])
+def test_a_namesake_datasets_package_is_refused(package, tmp_path):
+    """With another top-level `datasets` first on the path (as Hugging Face's would be),
+    importing sim or analysis fails with a message that says what is wrong."""
+    import subprocess
+    import sys
+
+    fake = tmp_path / "datasets"
+    fake.mkdir()
+    (fake / "__init__.py").write_text("load_dataset = None  # a namesake, not the contract\n")
+    env_path = f"{tmp_path}"
+    res = subprocess.run([sys.executable, "-c", f"import sys; sys.path.insert(0, {env_path!r}); "
+                          f"import {package}"], capture_output=True, text=True, timeout=120)
+    assert res.returncode != 0
+    assert "not this project's run-dataset package" in res.stderr
+    assert "own virtual environment" in res.stderr
