@@ -24,8 +24,18 @@ from datasets import schema
 TIME, LAYER, RUN = schema.TIME, schema.LAYER, schema.RUN
 
 
-def _weights(ds: xr.Dataset) -> xr.DataArray:
-    """Grain-steps per record and layer: ``count_layer * profile_steps`` (run, time, layer)."""
+# Layer variables that are per-step means over the whole layer (every step counts, empty
+# or not); the others (vx_layer, omega_layer) are means over the grains in the layer.
+PER_STEP_VARS = ("count_layer", "count_large_layer", "area_fraction_layer")
+
+
+def _weights(ds: xr.Dataset, var: str = "vx_layer") -> xr.DataArray:
+    """Weights of a record and layer (run, time, layer): grain-steps
+    ``count_layer * profile_steps`` for a per-grain mean, steps ``profile_steps`` for a
+    per-step quantity (`PER_STEP_VARS`), whose empty layers are zeros, not gaps."""
+    if var in PER_STEP_VARS:
+        steps = ds["profile_steps"] if "profile_steps" in ds else 1.0
+        return steps * xr.ones_like(ds[var])
     w = ds["count_layer"]
     if "profile_steps" in ds:
         w = w * ds["profile_steps"]
@@ -60,7 +70,7 @@ def per_run_profile(ds: xr.Dataset, var: str = "vx_layer", *, t_min: float | Non
     runs = ens.as_runs(ds)
     ens.require(runs, var, "count_layer", why=f"needed for the {var} profile")
     win = ens.time_window(runs, t_min, t_max)
-    num, den = _weighted_sums(win[var], _weights(win), TIME)
+    num, den = _weighted_sums(win[var], _weights(win, var), TIME)
     prof = num / den.where(den > 0)
     return prof.assign_attrs(ens.units_attrs(runs[var], t_min=_f(t_min), t_max=_f(t_max)))
 
@@ -99,7 +109,7 @@ def layer_profile(ds: xr.Dataset, var: str = "vx_layer", *, t_min: float | None 
 def _ensemble_profile(runs: xr.Dataset, var: str, t_min, t_max, n_blocks: int) -> xr.Dataset:
     ens.require(runs, var, "count_layer", why=f"needed for the {var} profile")
     win = ens.time_window(runs, t_min, t_max)
-    w = _weights(win)
+    w = _weights(win, var)
     nr = ens.n_runs(win)
     if nr > 1:
         num, den = _weighted_sums(win[var], w, TIME)
@@ -133,7 +143,8 @@ def _ensemble_profile(runs: xr.Dataset, var: str, t_min, t_max, n_blocks: int) -
         t_first=float(win[TIME][0]), t_last=float(win[TIME][-1]),
         n_records=int(win.sizes[TIME]), n_runs=nr, error_method=method,
         n_error_samples=n_samples,
-        weighting="count_layer * profile_steps (grain-steps per layer and record)",
+        weighting=("profile_steps (steps per record: a per-step quantity)" if var in PER_STEP_VARS
+                   else "count_layer * profile_steps (grain-steps per layer and record)"),
         averaging="exact time average per run (or block); equal-weight mean over runs "
                   "(or blocks); sem = std(ddof=1)/sqrt(n)",
     )

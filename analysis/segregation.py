@@ -217,7 +217,8 @@ def completion_time(ds: xr.Dataset, *, fraction: float = 0.9, reference: str = "
         "surface": the first record with ``h(t) >= fraction * surface_height(t)``.
         "plateau": the first record with ``h(t) - h(0) >= fraction * (h_final - h(0))``,
         where ``h_final`` is the mean of h over the last `plateau_window` of the records;
-        this always ends within the run, also for runs that do not segregate fully.
+        NaN for a run whose ``h_final - h(0)`` is within twice the scatter of those
+        records (it did not rise).
     stat : {"mean", "min"}
         Height statistic.
     plateau_window : float
@@ -243,11 +244,16 @@ def completion_time(ds: xr.Dataset, *, fraction: float = 0.9, reference: str = "
         ens.require(win, var)
         h = win[var]
         n_tail = max(1, int(round(plateau_window * win.sizes[TIME])))
-        plateau = h.isel({TIME: slice(-n_tail, None)}).mean(TIME)
+        tail = h.isel({TIME: slice(-n_tail, None)})
+        plateau = tail.mean(TIME)
         h0 = h.isel({TIME: 0}, drop=True)
-        reached = (h - h0) >= fraction * (plateau - h0)
+        # A run whose plateau is not above its start by more than the tail's own scatter
+        # did not rise: without this, h - h0 >= fraction * (plateau - h0) holds at t = 0.
+        rose = (plateau - h0) > 2 * tail.std(TIME)
+        reached = ((h - h0) >= fraction * (plateau - h0)) & rose
         rule = (f"{var} - {var}(0) >= {fraction:g} * (plateau - {var}(0)), plateau = mean over "
-                f"the last {n_tail} records")
+                f"the last {n_tail} records; never met when plateau - {var}(0) <= 2 x the "
+                f"standard deviation over those records (no rise)")
     t = ens.first_finite_time(reached)
     return t.assign_attrs(long_name="segregation time", units="1",
                           units_comment=ens.REDUCED_UNITS, fraction=float(fraction),

@@ -52,8 +52,7 @@ RUN_STATUS_FAILED_PREFIX = "failed"
 
 # When a variable is present. None: always. "rotation": only for scenes with the transverse
 # force (rotating grains). "grain_field": per-grain series the scene asked for in
-# output.grain_fields (and, for omega, only when rotating). "large": only when the run has
-# large grains (their heights are undefined otherwise).
+# output.grain_fields (and, for omega, only when rotating).
 ALWAYS, ROTATION, GRAIN_FIELD = None, "rotation", "grain_field"
 
 # Role of a variable: "coord" and "static" are written once (or per record for the time
@@ -75,9 +74,10 @@ class Var:
 
 _PROFILE_CELLS = "time: mean layer: mean"
 _PROFILE_COMMENT = (
-    "accumulated over every integration step of the sample interval ending at this time "
-    "(profile_steps of them), averaged horizontally over the whole chute length; a grain "
-    "belongs to the layer that holds its centre"
+    "accumulated over every integration step (every profile_stride-th, by default every "
+    "one) of the sample interval ending at this time (profile_steps of them), averaged "
+    "horizontally over the whole chute length; a grain belongs to the layer that holds its "
+    "centre"
 )
 
 VARIABLES: tuple[Var, ...] = (

@@ -116,7 +116,8 @@ class Output:
 
 @dataclass(frozen=True, kw_only=True)
 class Neighbor:
-    skin: float = 0.3            # Verlet skin; rebuild when a grain moved skin/2
+    skin: float = 0.3            # Verlet skin; rebuilt when the displacements' half range
+                                 # exceeds skin/2 (sim.kernels.neighbors)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -463,7 +464,8 @@ def validate_scene(scene: Scene) -> None:
     if p:  # the derived checks below need sane numbers
         raise ConfigError(p)
 
-    d_max = max([g.d_small, g.d_large if g.n_large else 0.0] + [e.diameter for e in g.explicit])
+    d_max = max([g.d_small, g.d_large if g.n_large else 0.0] + [e.diameter for e in g.explicit]
+                + ([ch.base_diameter] if ch.base else []))  # the base disks are in the cells too
     if d_max + nb.skin > ch.length / 3:
         p.append(f"chute.length = {ch.length:g} must be at least 3 x (largest diameter + neighbor.skin) "
                  f"= {3 * (d_max + nb.skin):g} for the periodic neighbour cells")

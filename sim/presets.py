@@ -16,8 +16,8 @@ def list_presets() -> dict[str, str]:
     out = {}
     for entry in sorted(_scene_dir().iterdir(), key=lambda p: p.name):
         if entry.name.endswith(".toml"):
-            first = entry.read_text().splitlines()[0] if entry.read_text() else ""
-            out[entry.name[:-5]] = first.lstrip("# ").strip()
+            lines = entry.read_text().splitlines()
+            out[entry.name[:-5]] = lines[0].lstrip("# ").strip() if lines else ""
     return out
 
 

@@ -394,13 +394,15 @@ def execute_run(run: RunSpec, cancel_name: str | None = None) -> dict:
         if state == "complete" and file_state(out, run.run_id)[0] == "complete":
             result.update(status="completed", reason="already complete")
             return result
-        check = _cancel_check(cancel_name)
+        holder: dict = {}
+        check = _cancel_check(cancel_name, holder)
         command = f"sim-sweep task {run.label}"
         sim = _resumable(out, run, check, command)
         if sim is not None:
             result["resumed"] = True
         else:
             sim = Simulation(scene, out, overwrite=True, command_line=command, progress=check)
+        holder["sim"] = sim
         sim.run()
         result.update(status="completed")
     except KeyboardInterrupt as exc:
@@ -432,9 +434,12 @@ def _resumable(out: Path, run: RunSpec, progress, command: str):
     return sim
 
 
-def _cancel_check(cancel_name: str | None) -> Callable[[int, int], None] | None:
-    """A Simulation progress callback that raises KeyboardInterrupt once the client has set
-    the dask Event `cancel_name` (looked at every CANCEL_POLL_S seconds)."""
+def _cancel_check(cancel_name: str | None, holder: dict) -> Callable[[int, int], None] | None:
+    """A Simulation progress callback that stops the run once the client has set the dask
+    Event `cancel_name` (looked at every CANCEL_POLL_S seconds): through
+    ``holder["sim"].request_stop()``, which ends the run at the next record boundary WITH a
+    checkpoint, as Ctrl-C does in sim-run; before the Simulation exists, by raising
+    KeyboardInterrupt."""
     if not cancel_name:
         return None
     try:
@@ -455,7 +460,11 @@ def _cancel_check(cancel_name: str | None) -> Callable[[int, int], None] | None:
         except Exception:  # noqa: BLE001 - scheduler gone: stop as well
             stop = True
         if stop:
-            raise KeyboardInterrupt("the sweep was stopped")
+            sim = holder.get("sim")
+            if sim is None:
+                raise KeyboardInterrupt("the sweep was stopped")
+            if not sim.stop_requested:
+                sim.request_stop()
 
     return check
 

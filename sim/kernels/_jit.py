@@ -18,8 +18,7 @@ FASTMATH = {"contract"}
 kernel = functools.partial(numba.njit, cache=True, error_model="numpy", nogil=True,
                            fastmath=FASTMATH)
 inline = functools.partial(numba.njit, inline="always", error_model="numpy", fastmath=FASTMATH)
-# Large helpers are compiled as ordinary functions: Numba links them into the caller's LLVM
-# module, where LLVM may still inline them (Numba's own IR-level inlining rejects calls
-# with very many arguments).
-helper = functools.partial(numba.njit, cache=True, error_model="numpy", nogil=True,
-                           fastmath=FASTMATH)
+# Large helpers called from kernels are kernels too (not `inline`): Numba links them into
+# the caller's LLVM module, where LLVM may still inline them, while Numba's own IR-level
+# inlining rejects calls with very many arguments.
+helper = kernel

@@ -63,7 +63,8 @@ def advance_frictionless(
                           False, y, grain_area, is_large, inv_layer_width, n_layers,
                           layer_sums, predict, vdx, vdy)
         st = drift(x, y, vx, vy, image_x, x_ref, y_ref, radius, n_mobile, period, dt, top,
-                   use_top, use_base, max_step_fraction, has_fixed, disp_range, diag)
+                   use_top, use_base, max_step_fraction, has_fixed, disp_range, diag,
+                   predict, vdy)
         if st != OK:
             diag[DIAG_STATUS] = st
             diag[DIAG_STEP] = step0
@@ -100,7 +101,8 @@ def advance_frictionless(
         if not more:
             break
         st = drift(x, y, vx, vy, image_x, x_ref, y_ref, radius, n_mobile, period, dt, top,
-                   use_top, use_base, max_step_fraction, has_fixed, disp_range, diag)
+                   use_top, use_base, max_step_fraction, has_fixed, disp_range, diag,
+                   predict, vdy)
         if st != OK:
             diag[DIAG_STATUS] = st
             diag[DIAG_STEP] = step0 + s + 1
@@ -133,7 +135,8 @@ def advance_frictional(
                         n_layers, layer_sums, predict,
                         vdx, vdy, wd)
         st = drift(x, y, vx, vy, image_x, x_ref, y_ref, radius, n_mobile, period, dt, top,
-                   use_top, use_base, max_step_fraction, has_fixed, disp_range, diag)
+                   use_top, use_base, max_step_fraction, has_fixed, disp_range, diag,
+                   predict, vdy)
         if st != OK:
             diag[DIAG_STATUS] = st
             diag[DIAG_STEP] = step0
@@ -173,7 +176,8 @@ def advance_frictional(
         if not more:
             break
         st = drift(x, y, vx, vy, image_x, x_ref, y_ref, radius, n_mobile, period, dt, top,
-                   use_top, use_base, max_step_fraction, has_fixed, disp_range, diag)
+                   use_top, use_base, max_step_fraction, has_fixed, disp_range, diag,
+                   predict, vdy)
         if st != OK:
             diag[DIAG_STATUS] = st
             diag[DIAG_STEP] = step0 + s + 1

@@ -102,7 +102,7 @@ def kick_frictional(vx, vy, omega, fx, fy, torque, inv_mass, inv_inertia, n_mobi
 
 @helper
 def drift(x, y, vx, vy, image_x, x_ref, y_ref, radius, n_mobile, period, dt, top, use_top,
-          use_base, max_step_fraction, has_fixed, disp_range, diag):
+          use_base, max_step_fraction, has_fixed, disp_range, diag, predict, vdy):
     """x += dt v with the top wall and the checks; returns a status bit (OK when all is well).
 
     Also stores in disp_range the half range (x, y) of the displacements since the last
@@ -133,6 +133,8 @@ def drift(x, y, vx, vy, image_x, x_ref, y_ref, radius, n_mobile, period, dt, top
                 yi = 2.0 * ceiling - yi
                 if vy[i] > 0.0:
                     vy[i] = -vy[i]
+                    if predict:  # the damping velocity bounces too (else it IS vy)
+                        vdy[i] = -vdy[i]
         if use_base and yi < 0.0 and status == OK:
             status = BELOW_BASE
             diag[1] = i

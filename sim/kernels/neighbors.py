@@ -58,8 +58,8 @@ def _store_pair(i, j, x, radius, period, n_pairs, pair_i, pair_j, pair_shift, pa
 
 @inline
 def cell_width(period, skin, small_radius):
-    """Cell width for grains of radius <= small_radius (plain Python: the engine sizes its
-    buffers with it)."""
+    """Cell width for grains of radius <= small_radius (also called from Python: the engine
+    sizes its buffers with it)."""
     return period / max(int(period / (2.0 * small_radius + skin)), 1)
 
 

@@ -1,23 +1,11 @@
-"""Small scenes for the simulator tests: seconds, not minutes."""
+"""Fixtures of the simulator tests; the scenes live in sim_scenes.py."""
 
 from __future__ import annotations
 
 import pytest
+from sim_scenes import small_scene_data
 
-from sim.config import merge, scene_from_dict
-
-
-def small_scene_data(**sections) -> dict:
-    """About 200 grains in a chute 20 long, short settle and run, records every 100 steps."""
-    base = {
-        "name": "small",
-        "seed": 3,
-        "grains": {"n_small": 200, "n_large": 4},
-        "chute": {"length": 20.0, "height": 40.0},
-        "protocol": {"settle_steps": 1000, "steps": 1000},
-        "output": {"interval": 100},
-    }
-    return merge(base, sections)
+from sim.config import scene_from_dict
 
 
 @pytest.fixture

@@ -19,7 +19,7 @@ from pathlib import Path
 import netCDF4
 import pytest
 import xarray as xr
-from conftest import small_scene_data
+from sim_scenes import small_scene_data
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 

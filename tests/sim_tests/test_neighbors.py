@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import small_scene_data
+from sim_scenes import small_scene_data
 
 from sim.config import scene_from_dict
 from sim.engine import Engine

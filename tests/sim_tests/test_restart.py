@@ -18,7 +18,7 @@ from pathlib import Path
 import netCDF4
 import numpy as np
 import pytest
-from conftest import small_scene_data
+from sim_scenes import small_scene_data
 
 from datasets.writer import OutputLock, OutputLockedError
 from sim.checkpoint import checkpoint_path, read_checkpoint, write_checkpoint

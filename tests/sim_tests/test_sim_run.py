@@ -11,7 +11,7 @@ import netCDF4
 import numpy as np
 import pytest
 import xarray as xr
-from conftest import small_scene_data
+from sim_scenes import small_scene_data
 
 from datasets import open_run, problems
 from sim.config import scene_from_dict
