@@ -11,7 +11,7 @@ import pathlib
 import xarray as xr
 
 from datasets.errors import RunFileError
-from datasets.fileio import unusable_reason
+from datasets.fileio import locked_for_writing, unusable_reason
 
 
 def open_dataset(path: str | os.PathLike, *, chunks=None) -> xr.Dataset:
@@ -36,7 +36,7 @@ def open_dataset(path: str | os.PathLike, *, chunks=None) -> xr.Dataset:
                                decode_timedelta=False)
     except Exception as err:  # netCDF4/HDF5 raise OSError, RuntimeError, ValueError, ...
         text = str(err) or type(err).__name__
-        if _locked_for_writing(path):
+        if locked_for_writing(path):
             reason = ("is locked by a process writing it (a run in progress?); wait for it, "
                       "or read the records synced so far with the environment variable "
                       "HDF5_USE_FILE_LOCKING=FALSE")
@@ -44,27 +44,3 @@ def open_dataset(path: str | os.PathLike, *, chunks=None) -> xr.Dataset:
             reason = f"cannot be read (truncated or corrupt file?): {text}"
         raise RunFileError(path, reason) from err
 
-
-def _locked_for_writing(path: pathlib.Path) -> bool:
-    """Whether another process holds HDF5's exclusive lock on `path`.
-
-    HDF5 takes an flock() on every file it opens, exclusive for writers, and netCDF4 then
-    reports only "NetCDF: HDF error"; probing with a shared lock tells the cases apart.
-    """
-    try:
-        import fcntl
-    except ImportError:  # not POSIX
-        return False
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return False
-    try:
-        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
-    except OSError:
-        return True
-    else:
-        fcntl.flock(fd, fcntl.LOCK_UN)
-        return False
-    finally:
-        os.close(fd)

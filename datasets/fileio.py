@@ -56,3 +56,28 @@ def fsync_dir(directory: Path) -> None:
         pass
     finally:
         os.close(fd)
+
+
+def locked_for_writing(path: Path) -> bool:
+    """Whether another process holds HDF5's exclusive lock on `path`.
+
+    HDF5 takes an flock() on every file it opens, exclusive for writers, and netCDF4 then
+    reports only "NetCDF: HDF error"; probing with a shared lock tells the cases apart.
+    """
+    try:
+        import fcntl
+    except ImportError:  # not POSIX
+        return False
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except OSError:
+        return True
+    else:
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return False
+    finally:
+        os.close(fd)

@@ -22,7 +22,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from datasets.fileio import unusable_reason
+from datasets.fileio import locked_for_writing, unusable_reason
 
 UNREADABLE, LOCKED, FOREIGN, STOPPED = "unreadable", "locked", "foreign", "stopped"
 # Signals by which a reader dies when the file broke it; any other signal stopped it from
@@ -106,26 +106,6 @@ def _die_with_parent() -> None:
 # --- child side --------------------------------------------------------------------------
 
 
-def _locked(path: Path) -> bool:
-    try:
-        import fcntl
-    except ImportError:  # pragma: no cover - not POSIX
-        return False
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return False
-    try:
-        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
-    except OSError:
-        return True
-    else:
-        fcntl.flock(fd, fcntl.LOCK_UN)
-        return False
-    finally:
-        os.close(fd)
-
-
 def _plain(value):
     import numpy as np
 
@@ -150,7 +130,7 @@ def _info(path: Path) -> dict:
     try:
         ds = netCDF4.Dataset(path, mode="r")
     except Exception as exc:  # netCDF4/HDF5 raise OSError, RuntimeError, ...
-        if _locked(path):
+        if locked_for_writing(path):
             return {"error": "is locked by a process writing it (a run in progress?)",
                     "kind": LOCKED}
         return {"error": f"cannot be read (truncated or corrupt file?): {exc}",
