@@ -357,17 +357,22 @@ def parse_assignment(text: str) -> dict:
     return nested
 
 
-def load_scene_data(path: str | Path) -> dict:
+def load_toml(path: str | Path, what: str = "scene file") -> dict:
+    """Read a TOML file; ConfigError with one line saying why it cannot be read."""
     path = Path(path)
     try:
         with open(path, "rb") as fh:
             return tomllib.load(fh)
     except FileNotFoundError:
-        raise ConfigError([f"scene file {path} does not exist"]) from None
+        raise ConfigError([f"{what} {path} does not exist"]) from None
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError([f"scene file {path} is not valid TOML: {exc}"]) from None
+        raise ConfigError([f"{what} {path} is not valid TOML: {exc}"]) from None
     except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError([f"scene file {path} cannot be read: {exc}"]) from None
+        raise ConfigError([f"{what} {path} cannot be read: {exc}"]) from None
+
+
+def load_scene_data(path: str | Path) -> dict:
+    return load_toml(path, "scene file")
 
 
 # ---------------------------------------------------------------------------------------

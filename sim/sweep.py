@@ -47,7 +47,6 @@ import math
 import os
 import sys
 import time
-import tomllib
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -179,14 +178,12 @@ def _seeds(value: Any, problems: list[str]) -> list[int]:
 
 
 def load_spec_data(path: str | os.PathLike) -> dict:
-    path = Path(path)
+    from sim.config import ConfigError, load_toml
+
     try:
-        with open(path, "rb") as fh:
-            return tomllib.load(fh)
-    except FileNotFoundError:
-        raise SweepError([f"sweep spec {path} does not exist"]) from None
-    except tomllib.TOMLDecodeError as exc:
-        raise SweepError([f"sweep spec {path} is not valid TOML: {exc}"]) from None
+        return load_toml(path, "sweep spec")
+    except ConfigError as exc:
+        raise SweepError(exc.problems) from None
 
 
 def load_sweep(spec: str | os.PathLike | dict, out: str | os.PathLike, *, mode: str = "full",

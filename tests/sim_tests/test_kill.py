@@ -7,30 +7,20 @@ bit (scripts/kill_stress.py does the work; ``-m slow`` runs the long loop, and
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import random
 import sys
 from pathlib import Path
 
 import pytest
+from kill_stress_module import load_kill_stress
 
 pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _load_kill_stress():
-    name = "chute_kill_stress"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / "kill_stress.py")
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[name] = module
-        spec.loader.exec_module(module)
-    return sys.modules[name]
-
-
-ks = _load_kill_stress()
+ks = load_kill_stress()
 
 
 @pytest.fixture(scope="module")

@@ -4,7 +4,6 @@ with what was saved. (Killing real processes: test_kill.py.)"""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import resource
@@ -18,6 +17,7 @@ from pathlib import Path
 import netCDF4
 import numpy as np
 import pytest
+from kill_stress_module import load_kill_stress
 from sim_scenes import small_scene_data
 
 from datasets.writer import OutputLock, OutputLockedError
@@ -31,18 +31,7 @@ from sim.simulation import AlreadyCompleteError, ResumeError, Simulation
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _load_kill_stress():
-    """scripts/kill_stress.py (comparison of runs, the kill loop) as a module."""
-    name = "chute_kill_stress"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / "kill_stress.py")
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[name] = module
-        spec.loader.exec_module(module)
-    return sys.modules[name]
-
-
-ks = _load_kill_stress()
+ks = load_kill_stress()
 
 
 def _scene(**sections):
