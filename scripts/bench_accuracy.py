@@ -81,9 +81,8 @@ def _two_disk_scene(disks, dt, variant, **contact):
 def _run_two(disks, t_end, dt, variant, **contact):
     eng = Engine(_two_disk_scene(disks, dt, variant, **contact))
     eng.advance(int(round(t_end / dt)))
-    s = eng.state
-    return s.vx[:2].copy(), s.vy[:2].copy(), s.omega[:2].copy(), \
-        (s.x[:2] + s.image_x[:2] * 50.0), s.y[:2].copy()
+    s, by_id = eng.state, eng.in_grain_order
+    return by_id(s.vx), by_id(s.vy), by_id(s.omega), eng.unwrapped_x(), by_id(s.y)
 
 
 def two_disk_errors(dts):
@@ -176,7 +175,9 @@ STATE_KEYS = ("x", "y", "vx", "vy", "omega", "image_x")
 
 
 def settled_state(seed: int) -> dict:
-    sc = scene_from_dict({"seed": seed, "protocol": {"settle_steps": SETTLE}})
+    # unsorted storage: the copied arrays are then in grain-id order, as flow_run expects
+    sc = scene_from_dict({"seed": seed, "protocol": {"settle_steps": SETTLE},
+                          "neighbor": {"sort_interval": 0}})
     eng = Engine(sc)
     eng.accumulate_profiles = False
     eng.advance(SETTLE)
@@ -209,7 +210,7 @@ def flow_run(state: dict, seed: int, dt: float, variant: str, skin: float, t_flo
         m = s.n_mobile
         t.append(eng.time)
         vx_mean.append(float(s.vx[:m].mean()))
-        h_large.append(float(s.y[:m][large].mean()))
+        h_large.append(float(eng.in_grain_order(s.y)[large].mean()))
         if k == n_rec // 2 - 1:
             eng.take_profiles()  # profiles over the second half only
     prof = eng.take_profiles()

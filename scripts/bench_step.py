@@ -97,6 +97,9 @@ def main(argv=None):
     p.add_argument("--develop", type=int, default=20000, help="flow steps before timing")
     p.add_argument("--no-baseline", action="store_true",
                    help="skip the side-by-side run of the kernels before issue 5")
+    p.add_argument("--threads", action="store_true",
+                   help="also time 1 against 2 threads (parallel.threads) on long chutes "
+                        "(wall time: run it on an idle machine)")
     p.add_argument("--scaling", action="store_true",
                    help="also time long chutes from 2,000 to 1,000,000 grains (several minutes)")
     args = p.parse_args(argv)
@@ -154,7 +157,9 @@ def main(argv=None):
             b, a = by[name + " before"][3], by[name][3]
             print(f"{name:24s} {b:9.1f} {a:9.1f} {a / b:12.3f}")
     if args.scaling:
-        scaling(args.repeats)
+        scaling(args.repeats, args.settle, args.develop)
+    if args.threads:
+        threads(args.repeats, args.settle, args.develop)
 
 
 def engine_bytes(eng: Engine) -> int:
@@ -168,26 +173,110 @@ def engine_bytes(eng: Engine) -> int:
     return total
 
 
-def scaling(repeats: int, factors=(1, 10, 100, 500)):
-    """Long chutes: L = 75 k with 2020 k grains (same depth), short settle, then timed steps.
+def developed_state(settle: int, develop: int) -> Engine:
+    """The base scene settled, tilted and flowing: the unit cell of the long chutes."""
+    eng = Engine(scene_from_dict({"protocol": {"settle_steps": settle},
+                                  "output": {"interval": 10 ** 9}}))
+    eng.accumulate_profiles = False
+    eng.advance(settle)
+    eng.tilt()
+    eng.advance(develop)
+    return eng
 
-    The state is a falling, colliding pack rather than the developed flow of the main table
-    (a 1e6-grain settle would take an hour), so compare the rows with each other.
+
+def tiled_engine(cell: Engine, k: int, sort_interval: int, seed: int = 5, threads: int = 1) -> Engine:
+    """k copies of the developed base flow side by side (L = 75 k), so every chute has the
+    same local structure and the cost per grain-step is comparable across sizes. The grains
+    are stored in a random order, as the random placement of a real run leaves them."""
+    L = cell.scene.chute.length
+    g = cell.scene.grains
+    data = {"grains": {"n_small": g.n_small * k, "n_large": g.n_large * k},
+            "chute": {"length": L * k}, "protocol": {"settle_steps": 0},
+            "output": {"interval": 10 ** 9}, "neighbor": {"sort_interval": sort_interval},
+            "parallel": {"threads": threads}}
+    eng = Engine(scene_from_dict(data))
+    eng.accumulate_profiles = False
+    m = cell.state.n_mobile
+    perm = np.random.default_rng(seed).permutation(m * k)
+    for name in Engine._STATE_PER_GRAIN + ("_grain_area",):
+        src = getattr(cell.state, name, None)
+        src = getattr(cell, name) if src is None and hasattr(cell, name) else src
+        if src is None:
+            continue
+        tiled = np.tile(cell.in_grain_order(src), k)
+        if name == "x":  # copy c shifted by c periods of the unit cell
+            tiled = np.tile(cell.unwrapped_x() % L, k) + np.repeat(np.arange(k) * L, m)
+        elif name == "image_x":
+            tiled = np.zeros(m * k, np.int64)
+        dst = getattr(eng.state, name, None)
+        dst = getattr(eng, name) if dst is None and hasattr(eng, name) else dst
+        dst[: m * k] = tiled[perm]
+    eng.species[:] = np.tile(cell.species, k)[perm]
+    eng.gx, eng.gy = cell.gx, cell.gy
+    eng._rebuild()
+    eng._evaluate_forces()
+    return eng
+
+
+def scaling(repeats: int, settle: int, develop: int, factors=(1, 10, 100, 500)):
+    """Long chutes from 2,020 to 1,010,000 grains: k copies of the developed base flow.
+
+    Each size twice, in the same process: grains left in placement order (random in space)
+    and re-sorted into cell order every 1000 steps (neighbor.sort_interval, the default).
     """
-    print(f"\n{'grains':>9s} {'L':>7s} {'ns/grain-step':>13s} {'vs 2k':>6s} {'bytes/grain':>11s}")
-    ref = None
+    cell = developed_state(settle, develop)
+    print(f"\n{'grains':>9s} {'L':>7s} {'storage':>10s} {'ns/grain-step':>13s} {'vs 2k':>6s} "
+          f"{'sorted/random':>13s} {'bytes/grain':>11s}")
+    ref = {}
     for k in factors:
-        data = {"grains": {"n_small": 2000 * k, "n_large": 20 * k}, "chute": {"length": 75.0 * k},
-                "protocol": {"settle_steps": 0}, "output": {"interval": 10 ** 9}}
-        eng = Engine(scene_from_dict(data))
-        eng.accumulate_profiles = False
-        eng.advance(3000)
         steps = max(20, 100000 // k)
-        t = _timed(lambda: eng.advance(steps), repeats) / steps / eng.state.n_mobile * 1e9
-        ref = ref or t
-        print(f"{eng.state.n_mobile:9d} {75.0 * k:7g} {t:13.1f} {t / ref:6.2f} "
-              f"{engine_bytes(eng) / eng.state.n_mobile:11.0f}")
+        row = {}
+        for label, interval in (("random", 0), ("cell order", 1000)):
+            eng = tiled_engine(cell, k, interval)
+            eng.advance(20)  # the sorted one is sorted at step 0 (and again every 1000)
+            t = _timed(lambda: eng.advance(steps), repeats) / steps / eng.state.n_mobile * 1e9
+            ref.setdefault(label, t)
+            row[label] = t
+            print(f"{eng.state.n_mobile:9d} {75.0 * k:7g} {label:>10s} {t:13.1f} "
+                  f"{t / ref[label]:6.2f} {row[label] / row['random']:13.2f} "
+                  f"{engine_bytes(eng) / eng.state.n_mobile:11.0f}")
+            sys.stdout.flush()
+            del eng
+
+
+def _wall(fn, repeats):
+    out = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t)
+    return statistics.median(out)
+
+
+def threads(repeats: int, settle: int, develop: int, factors=(1, 50, 100, 500), n=2):
+    """Wall time of one step on 1 and n threads (parallel.threads), same tiled chute, same
+    process, interleaved; the grains in cell order. Needs an otherwise idle machine."""
+    import numba
+    cell = developed_state(settle, develop)
+    print(f"\n{'grains':>9s} {'threads':>7s} {'ms/step':>8s} {'ns/grain-step':>13s} "
+          f"{'speedup':>7s}   (wall time; {numba.config.NUMBA_NUM_THREADS} cores, "
+          f"threading layer {numba.config.THREADING_LAYER})")
+    for k in factors:
+        steps = max(20, 40000 // k)
+        engines = {t: tiled_engine(cell, k, 1000, threads=t) for t in (1, n)}
+        for e in engines.values():
+            e.advance(20)
+        times = {t: [] for t in engines}
+        for _ in range(repeats):
+            for t, e in engines.items():
+                times[t].append(_wall(lambda: e.advance(steps), 1) / steps)
+        base = statistics.median(times[1])
+        for t in engines:
+            tt = statistics.median(times[t])
+            print(f"{engines[t].state.n_mobile:9d} {t:7d} {tt * 1e3:8.3f} "
+                  f"{tt / engines[t].state.n_mobile * 1e9:13.1f} {base / tt:7.2f}")
         sys.stdout.flush()
+        del engines
 
 
 if __name__ == "__main__":

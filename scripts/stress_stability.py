@@ -57,7 +57,7 @@ def physical_problem(eng: Engine, n0: int) -> str | None:
     if not all(np.all(np.isfinite(a[:m])) for a in arrays):
         return "non-finite state"
     if ch.base and s.y[:m].min() < 0:
-        return f"grain {int(np.argmin(s.y[:m]))} below the base"
+        return f"grain {eng.grain_id(int(np.argmin(s.y[:m])))} below the base"
     if ch.top_wall and np.any(s.y[:m] > ch.height - s.radius[:m] + 1e-9):
         return "grain above the top wall"
     ov = eng.max_overlap()

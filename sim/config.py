@@ -118,6 +118,15 @@ class Output:
 class Neighbor:
     skin: float = 0.3            # Verlet skin; rebuilt when the displacements' half range
                                  # exceeds skin/2 (sim.kernels.neighbors)
+    sort_interval: int = 1000    # steps between re-sorting the grains into cell order in
+                                 # memory (sim.engine: keeps long chutes cache-friendly); 0: never
+
+
+@dataclass(frozen=True, kw_only=True)
+class Parallel:
+    threads: int = 1             # 1: the serial kernels. n > 1: every pass split into n
+                                 # fixed parts run on up to n threads (sim.kernels.parallel);
+                                 # results depend on n (summation order), not on the machine
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -130,6 +139,7 @@ class Scene:
     protocol: Protocol = field(default_factory=Protocol)
     output: Output = field(default_factory=Output)
     neighbor: Neighbor = field(default_factory=Neighbor)
+    parallel: Parallel = field(default_factory=Parallel)
 
     @property
     def rotating(self) -> bool:
@@ -157,7 +167,7 @@ class Scene:
 
 
 _SECTIONS = {"grains": Grains, "contact": Contact, "chute": Chute, "protocol": Protocol,
-             "output": Output, "neighbor": Neighbor}
+             "output": Output, "neighbor": Neighbor, "parallel": Parallel}
 _TOP_KEYS = {"name", "seed", *_SECTIONS}
 _EXPLICIT_KEYS = {f.name for f in dataclasses.fields(ExplicitGrain)}
 
@@ -327,7 +337,7 @@ def merge(base: dict, override: dict) -> dict:
 
 # Short names the paper uses, accepted by --set.
 ALIASES = {"beta": "protocol.beta_deg", "D": "grains.d_large", "dt": "protocol.dt",
-           "g": "protocol.g", "steps": "protocol.steps"}
+           "g": "protocol.g", "steps": "protocol.steps", "threads": "parallel.threads"}
 
 
 def parse_assignment(text: str) -> dict:
@@ -466,6 +476,8 @@ def validate_scene(scene: Scene) -> None:
     _range(p, "output.layer_width", o.layer_width, 0.01, 1000.0)
     _range(p, "output.profile_stride", o.profile_stride, 1, 10**9)
     _range(p, "neighbor.skin", nb.skin, 0.01, 5.0)
+    _range(p, "neighbor.sort_interval", nb.sort_interval, 0, 10**12)
+    _range(p, "parallel.threads", scene.parallel.threads, 1, 256)
     if p:  # the derived checks below need sane numbers
         raise ConfigError(p)
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 
 from sim.build import base_positions, initial_grains
@@ -20,6 +21,7 @@ from sim.kernels.integrate import (LAYER_AREA, LAYER_COUNT, LAYER_LARGE, LAYER_O
 from sim.kernels.forces import contact_forces_frictional, contact_forces_frictionless
 from sim.kernels.neighbors import build_pairs, cell_width
 from sim.kernels.observe import max_overlap, surface_height
+from sim.kernels.parallel import advance_parallel, build_pairs_parallel
 from sim.state import State, allocate_state
 
 # A grain may move at most this fraction of its radius in one step; beyond it the contact
@@ -101,6 +103,11 @@ class Engine:
         self._area = self._layer_sums[:, LAYER_AREA]
         self._profile_steps = np.zeros(1, np.int64)
         self.accumulate_profiles = True
+        self._setup_parallel(scene.parallel.threads)
+        # Storage order: the mobile grains are re-sorted into cell order every
+        # neighbor.sort_interval steps (see _sort_grains); grain_order[k] is the grain id
+        # (the index in the dataset) of storage slot k.
+        self.grain_order = np.arange(self.state.n_mobile, dtype=np.int64)
         self.set_gravity(tilted=scene.protocol.settle_steps == 0)
         self._rebuild()
         deep = self._evaluate_forces()
@@ -109,6 +116,28 @@ class Engine:
             self._diag[st.DIAG_PARTNER] = self._pair_j[deep]
             self._diag[st.DIAG_STEP] = 0
             self._raise_unstable(st.DEEP_OVERLAP)
+
+    def _setup_parallel(self, threads: int) -> None:
+        """More than one thread: the work arrays of sim.kernels.parallel, with n_slabs the
+        largest multiple of 3 up to 3 x threads whose slabs are as wide as the pair stencil
+        reaches (else the serial kernels)."""
+        ch, skin = self.scene.chute, self.scene.neighbor.skin
+        cell_w = cell_width(ch.length, skin, self.small_radius)
+        n_cols = int(round(ch.length / cell_w))
+        reach = (int(math.ceil((2 * self.max_radius + skin) / cell_w))
+                 if self.max_radius > self.small_radius else 1)
+        k = threads if threads > 1 else 0
+        while k and n_cols // (3 * k) < max(reach, 1):
+            k -= 1
+        self.n_threads = threads
+        self.parallel = k > 0
+        if not self.parallel:
+            return
+        self._slab_start = np.zeros(3 * k + 1, np.int64)
+        self._deep_out = np.zeros(3 * k, np.int64)
+        self._block_out = np.zeros((threads, 6))  # one block of grains a thread
+        self._layer_parts = np.zeros((threads, self.n_layers, N_LAYER_SUMS))
+        numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
 
     def _small_class_radius(self) -> float:
         """Radius bound of the neighbour list's small class (see build_pairs): the small
@@ -150,11 +179,12 @@ class Engine:
     def _rebuild(self) -> None:
         s = self.state
         while True:
-            n = build_pairs(s.x, s.y, s.image_x, s.radius, s.n_mobile, self.scene.chute.length,
-                            self.scene.neighbor.skin, self.small_radius, self.max_radius,
-                            self._cell_of,
-                            self._cell_start, self._cell_fill, self._cell_items,
-                            *self._pair_arrays)
+            args = (s.x, s.y, s.image_x, s.radius, s.n_mobile, self.scene.chute.length,
+                    self.scene.neighbor.skin, self.small_radius, self.max_radius, self._cell_of,
+                    self._cell_start, self._cell_fill, self._cell_items, *self._pair_arrays)
+            # the parallel kernels need the pair list in slabs, which their build records
+            n = (build_pairs_parallel(*args, self._slab_start) if self.parallel
+                 else build_pairs(*args))
             if n <= self._pair_i.size:
                 break
             self._grow_pairs(n)
@@ -164,6 +194,46 @@ class Engine:
         self._y_ref[:] = s.y[:m]
         self._disp_range[:] = 0.0
         self.rebuilds += 1
+
+    def _sort_grains(self) -> None:
+        """Put the mobile grains in memory in the order of their neighbour cells (column by
+        column), so that a grain's partners sit close to it in every array: the force loop
+        then runs from cache instead of memory on long chutes. Permutes every per-grain
+        array in place (aliases such as the half-step damping velocities stay aliases) and
+        rebuilds the pair list for the new indices. Deterministic: the order is that of the
+        counting sort in build_pairs."""
+        s = self.state
+        m = s.n_mobile
+        self._rebuild()  # wraps x and fills _cell_items in cell order
+        items = self._cell_items
+        perm = items[items < m].astype(np.int64)
+        if np.array_equal(perm, np.arange(m)):
+            return
+        seen = set()
+        for obj, names in ((s, self._STATE_PER_GRAIN), (self, self._ENGINE_PER_GRAIN)):
+            for name in names:
+                value = getattr(obj, name)
+                if value is not None and id(value) not in seen:
+                    seen.add(id(value))
+                    value[:m] = value[:m][perm]
+        self.grain_order[:] = self.grain_order[perm]
+        self._rebuild()
+
+    # Every per-grain array in storage order (a test checks that a sorted run follows the
+    # unsorted one, which fails if an array is missing here). species stays in grain-id order.
+    _STATE_PER_GRAIN = ("x", "y", "vx", "vy", "fx", "fy", "image_x", "radius", "inv_mass",
+                        "is_large", "omega", "torque", "inv_inertia")
+    _ENGINE_PER_GRAIN = ("_grain_area", "_vdx", "_vdy", "_wd", "_x_ref", "_y_ref")
+
+    def in_grain_order(self, values: np.ndarray) -> np.ndarray:
+        """A per-grain array of the storage (mobile part) in grain-id order (a new array)."""
+        out = np.empty(self.state.n_mobile, dtype=values.dtype)
+        out[self.grain_order] = values[: self.state.n_mobile]
+        return out
+
+    def grain_id(self, index: int) -> int:
+        """The grain id (dataset index) of a storage index; base disks keep theirs."""
+        return int(self.grain_order[index]) if 0 <= index < self.state.n_mobile else int(index)
 
     def _grow_pairs(self, needed: int) -> None:
         cap = int(needed * 1.5) + 64
@@ -190,7 +260,23 @@ class Engine:
                                            self._deep2)
 
     def advance(self, n_steps: int) -> None:
-        """Advance ``n_steps`` steps; raises UnstableRunError at the first bad step."""
+        """Advance ``n_steps`` steps; raises UnstableRunError at the first bad step.
+
+        Every ``neighbor.sort_interval`` steps (counted from step 0, so a resumed run sorts
+        where the uninterrupted one did) the grains are first re-sorted into cell order.
+        """
+        every = self.scene.neighbor.sort_interval
+        left = int(n_steps)
+        while left > 0:
+            chunk = left
+            if every:
+                if self.step % every == 0:
+                    self._sort_grains()
+                chunk = min(left, every - self.step % every)
+            self._advance_unsorted(chunk)
+            left -= chunk
+
+    def _advance_unsorted(self, n_steps: int) -> None:
         resume = False
         left = int(n_steps)
         while left > 0 or resume:
@@ -212,7 +298,23 @@ class Engine:
         self._diag[st.DIAG_REBUILDS] = 0
         n_layers = self.n_layers if self.accumulate_profiles else 0
         common_tail = (o.layer_width, n_layers, o.profile_stride, self.step)
-        if self.rotating:
+        if self.parallel:
+            none = np.zeros(0)
+            numba.set_num_threads(min(self.n_threads, numba.config.NUMBA_NUM_THREADS))
+            status, done = advance_parallel(
+                s.x, s.y, s.vx, s.vy, s.omega if self.rotating else none, self._vdx, self._vdy,
+                self._wd if self.rotating else none, s.fx, s.fy,
+                s.torque if self.rotating else none, s.image_x, self._x_ref, self._y_ref,
+                s.radius, s.inv_mass, s.inv_inertia if self.rotating else none, s.is_large,
+                self._grain_area, s.n_mobile, self._predict, self.rotating, *self._pair_arrays,
+                self._n_pairs, self._cell_of, self._cell_start, self._cell_fill, self._cell_items,
+                self._disp_range, ch.length, ch.height, ch.top_wall, ch.base, c.gamma_n,
+                c.gamma_s, c.mu, self.gx, self.gy, sc.protocol.dt, sc.neighbor.skin,
+                self.small_radius, self.max_radius, MAX_STEP_FRACTION, self._deep2,
+                *common_tail, self._layer_sums, self._layer_parts, self._block_out,
+                self._slab_start, self._deep_out, self._profile_steps, n_steps, resume,
+                self._diag)
+        elif self.rotating:
             status, done = advance_frictional(
                 s.x, s.y, s.vx, s.vy, s.omega, self._vdx, self._vdy, self._wd, s.fx, s.fy,
                 s.torque, s.image_x, self._x_ref, self._y_ref, s.radius, s.inv_mass,
@@ -239,7 +341,8 @@ class Engine:
 
     def _raise_unstable(self, status: int) -> None:
         s, pr = self.state, self.scene.protocol
-        grain = int(self._diag[st.DIAG_GRAIN])
+        grain = int(self._diag[st.DIAG_GRAIN])  # storage index here; messages name grain ids
+        gid = self.grain_id(grain)
         step = int(self._diag[st.DIAG_STEP])
         t = (step - (self.tilt_step if self.tilt_step is not None else pr.settle_steps)) * pr.dt
         where = f"at t = {t:.6g} (step {step})"
@@ -251,17 +354,17 @@ class Engine:
                    f"reduce protocol.dt (now {pr.dt:g}, estimated limit {dt_max:.3g})")
         soften = (f"lower protocol.g (now {pr.g:g}) or protocol.beta_deg (now {pr.beta_deg:g})")
         if status & st.NONFINITE:
-            what = f"grain {grain} (d = {d:g}) got a non-finite position or velocity {where}"
+            what = f"grain {gid} (d = {d:g}) got a non-finite position or velocity {where}"
             cure = f"{dt_cure}; check the initial overlaps"
         elif status & st.TOO_FAST:
             speed = math.hypot(s.vx[grain], s.vy[grain])
             need = MAX_STEP_FRACTION * 0.5 * d / speed if speed > 0 else float("nan")
-            what = (f"grain {grain} (d = {d:g}) moved {speed * pr.dt / d:.3g} d in one step "
+            what = (f"grain {gid} (d = {d:g}) moved {speed * pr.dt / d:.3g} d in one step "
                     f"(speed {speed:.4g}) {where}; the limit is {MAX_STEP_FRACTION / 2:g} d")
             cure = (f"{dt_cure}; at this speed a step must be below {need:.3g}; if the flow "
                     f"runs away (a steep slope or strong gravity), {soften}")
         elif status & st.BELOW_BASE:
-            what = (f"grain {grain} (d = {d:g}) passed through the base (y = {s.y[grain]:.4g}) "
+            what = (f"grain {gid} (d = {d:g}) passed through the base (y = {s.y[grain]:.4g}) "
                     f"{where}")
             cure = (f"{dt_cure}; or {soften}, or start the grains above the base disks "
                     f"(y >= {0.5 * (d + self.scene.chute.base_diameter):.3g} clears them)")
@@ -270,14 +373,14 @@ class Engine:
             ov = self._pair_overlap(grain, other)
             kind = "base disk" if other >= s.n_mobile else "grain"
             d_o = 2 * s.radius[other]
-            what = (f"grain {grain} (d = {d:g}) and {kind} {other} (d = {d_o:g}) overlap by "
+            what = (f"grain {gid} (d = {d:g}) and {kind} {self.grain_id(other)} (d = {d_o:g}) overlap by "
                     f"{ov:.3g} of their contact distance {where}; the bound is {MAX_OVERLAP:g}")
             cure = (f"if it is in the initial positions, separate them; else {dt_cure}, or "
                     f"{soften} (the weight of a deep layer presses grains together)")
         else:
             what = f"kernel status {status} {where}"
             cure = dt_cure
-        raise UnstableRunError(f"unstable run: {what}. Cure: {cure}.", step=step, grain=grain,
+        raise UnstableRunError(f"unstable run: {what}. Cure: {cure}.", step=step, grain=gid,
                                status=status)
 
     def _pair_overlap(self, i: int, j: int) -> float:
@@ -308,9 +411,10 @@ class Engine:
         return out
 
     def unwrapped_x(self) -> np.ndarray:
+        """Unwrapped x of the mobile grains, in grain-id order."""
         s = self.state
         m = s.n_mobile
-        return s.x[:m] + s.image_x[:m] * self.scene.chute.length
+        return self.in_grain_order(s.x[:m] + s.image_x[:m] * self.scene.chute.length)
 
     def max_overlap(self) -> float:
         s = self.state

@@ -589,8 +589,7 @@ class Simulation:
 
     def _write_static(self) -> None:
         eng, o = self.engine, self.scene.output
-        s = eng.state
-        d = 2 * s.radius[: s.n_mobile]
+        d = 2 * eng.in_grain_order(eng.state.radius)
         edges = np.arange(eng.n_layers + 1) * o.layer_width
         with self._writing("the static variables"):
             self.writer.write_static(diameter=d, mass=d * d, species=eng.species,
@@ -600,11 +599,10 @@ class Simulation:
     def _record(self) -> None:
         eng, w = self.engine, self.writer
         s = eng.state
-        m = s.n_mobile
-        x = eng.unwrapped_x()
-        y, vx, vy = s.y[:m], s.vx[:m], s.vy[:m]
+        x = eng.unwrapped_x()  # grain-id order, as every per-grain value written
+        y, vx, vy = (eng.in_grain_order(a) for a in (s.y, s.vx, s.vy))
         large = eng.species == schema.LARGE
-        mass = s.mass
+        mass = eng.in_grain_order(s.mass)
         values = {
             "mean_vx": float(vx.mean()),
             "mean_height_large": float(y[large].mean()) if large.any() else math.nan,
@@ -619,9 +617,10 @@ class Simulation:
         self._rebuilds_seen = eng.rebuilds
         fields = {"x": x, "y": y, "vx": vx, "vy": vy}
         if eng.rotating:
-            omega = s.omega[:m]
+            omega = eng.in_grain_order(s.omega)
             fields["omega"] = omega
-            values["rotational_energy"] = float(0.5 * (omega * omega / s.inv_inertia[:m]).sum())
+            inertia = 1.0 / eng.in_grain_order(s.inv_inertia)
+            values["rotational_energy"] = float(0.5 * (omega * omega * inertia).sum())
         for name in self.scene.grain_fields:
             values[name] = fields[name]
         values.update(eng.take_profiles())

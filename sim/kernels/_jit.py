@@ -17,6 +17,9 @@ FASTMATH = {"contract"}
 
 kernel = functools.partial(numba.njit, cache=True, error_model="numpy", nogil=True,
                            fastmath=FASTMATH)
+# The multi-threaded passes (sim.kernels.parallel): prange loops over fixed blocks.
+parallel_kernel = functools.partial(numba.njit, cache=True, error_model="numpy", nogil=True,
+                                    fastmath=FASTMATH, parallel=True)
 inline = functools.partial(numba.njit, inline="always", error_model="numpy", fastmath=FASTMATH)
 # Large helpers called from kernels are kernels too (not `inline`): Numba links them into
 # the caller's LLVM module, where LLVM may still inline them, while Numba's own IR-level

@@ -59,7 +59,7 @@ def advance_frictionless(
     n_pairs = n_pairs_io[0]
     diag[DIAG_GRAIN] = -1
     if not resume:  # open the first step
-        kick_frictionless(vx, vy, fx, fy, inv_mass, n_mobile, gx, gy, half_dt, False, True,
+        kick_frictionless(vx, vy, fx, fy, inv_mass, 0, n_mobile, gx, gy, half_dt, False, True,
                           False, y, grain_area, is_large, inv_layer_width, n_layers,
                           layer_sums, predict, vdx, vdy)
         st = drift(x, y, vx, vy, image_x, x_ref, y_ref, radius, n_mobile, period, dt, top,
@@ -87,13 +87,13 @@ def advance_frictionless(
         for b in range(n_mobile, x.size):  # base disks; the mobile f was zeroed by the kick
             fx[b] = 0.0
             fy[b] = 0.0
-        deep = frictionless_forces(x, y, vdx, vdy, pair_i, pair_j, n_pairs, pair_shift,
+        deep = frictionless_forces(x, y, vdx, vdy, pair_i, pair_j, 0, n_pairs, pair_shift,
                                    pair_rc2, pair_sig2, gamma_n, deep2, fx, fy)
         if deep >= 0:
             return _deep_overlap(diag, pair_i, pair_j, deep, step0 + s, n_pairs_io, n_pairs), s
         accumulate = n_layers > 0 and (step0 + s + 1) % profile_stride == 0
         more = s + 1 < n_steps
-        kick_frictionless(vx, vy, fx, fy, inv_mass, n_mobile, gx, gy, half_dt, True, more,
+        kick_frictionless(vx, vy, fx, fy, inv_mass, 0, n_mobile, gx, gy, half_dt, True, more,
                           accumulate, y, grain_area, is_large, inv_layer_width, n_layers,
                           layer_sums, predict, vdx, vdy)
         if accumulate:
@@ -130,8 +130,8 @@ def advance_frictional(
     n_pairs = n_pairs_io[0]
     diag[DIAG_GRAIN] = -1
     if not resume:
-        kick_frictional(vx, vy, omega, fx, fy, torque, inv_mass, inv_inertia, n_mobile, gx, gy,
-                        half_dt, False, True, False, y, grain_area, is_large, inv_layer_width,
+        kick_frictional(vx, vy, omega, fx, fy, torque, inv_mass, inv_inertia, 0, n_mobile, gx,
+                        gy, half_dt, False, True, False, y, grain_area, is_large, inv_layer_width,
                         n_layers, layer_sums, predict,
                         vdx, vdy, wd)
         st = drift(x, y, vx, vy, image_x, x_ref, y_ref, radius, n_mobile, period, dt, top,
@@ -160,15 +160,15 @@ def advance_frictional(
             fx[b] = 0.0
             fy[b] = 0.0
             torque[b] = 0.0
-        deep = frictional_forces(x, y, vdx, vdy, wd, pair_i, pair_j, n_pairs, pair_shift,
+        deep = frictional_forces(x, y, vdx, vdy, wd, pair_i, pair_j, 0, n_pairs, pair_shift,
                                  pair_rc2, pair_sig2, pair_frac, gamma_n, gamma_s, mu, deep2,
                                  fx, fy, torque)
         if deep >= 0:
             return _deep_overlap(diag, pair_i, pair_j, deep, step0 + s, n_pairs_io, n_pairs), s
         accumulate = n_layers > 0 and (step0 + s + 1) % profile_stride == 0
         more = s + 1 < n_steps
-        kick_frictional(vx, vy, omega, fx, fy, torque, inv_mass, inv_inertia, n_mobile, gx, gy,
-                        half_dt, True, more, accumulate, y, grain_area, is_large, inv_layer_width,
+        kick_frictional(vx, vy, omega, fx, fy, torque, inv_mass, inv_inertia, 0, n_mobile, gx,
+                        gy, half_dt, True, more, accumulate, y, grain_area, is_large, inv_layer_width,
                         n_layers, layer_sums, predict,
                         vdx, vdy, wd)
         if accumulate:

@@ -9,8 +9,9 @@ continuous; the build wraps it).
 
 The frictionless variant (no transverse force, MODEL.md) has no angular arrays and no
 tangential arithmetic at all, so a scene without rotation pays nothing for it. Forces are
-accumulated into fx, fy (and torque), which the caller zeroes; the loops return the index
-of the last pair overlapping by more than the bound (r < sqrt(deep2) r_c), or -1; fixed base disks receive
+accumulated into fx, fy (and torque), which the caller zeroes, over the pairs k0 <= k < k1
+(the parallel kernels give each thread a range and its own force arrays); the loops return
+the index of the last pair overlapping by more than the bound (r < sqrt(deep2) r_c), or -1; fixed base disks receive
 forces too (harmless: their inverse mass is zero) so the loop has no branch on them.
 """
 
@@ -21,10 +22,10 @@ from sim.kernels.pairs import repulsion_over_r, transverse_force
 
 
 @inline
-def frictionless_forces(x, y, vx, vy, pair_i, pair_j, n_pairs, pair_shift, pair_rc2, pair_sig2,
+def frictionless_forces(x, y, vx, vy, pair_i, pair_j, k0, k1, pair_shift, pair_rc2, pair_sig2,
                         gamma_n, deep2, fx, fy):
     deep = -1
-    for k in range(n_pairs):
+    for k in range(k0, k1):
         i = pair_i[k]
         j = pair_j[k]
         dx = x[i] - x[j] + pair_shift[k]
@@ -47,10 +48,10 @@ def frictionless_forces(x, y, vx, vy, pair_i, pair_j, n_pairs, pair_shift, pair_
 
 
 @inline
-def frictional_forces(x, y, vx, vy, omega, pair_i, pair_j, n_pairs, pair_shift, pair_rc2,
+def frictional_forces(x, y, vx, vy, omega, pair_i, pair_j, k0, k1, pair_shift, pair_rc2,
                       pair_sig2, pair_frac, gamma_n, gamma_s, mu, deep2, fx, fy, torque):
     deep = -1
-    for k in range(n_pairs):
+    for k in range(k0, k1):
         i = pair_i[k]
         j = pair_j[k]
         dx = x[i] - x[j] + pair_shift[k]
@@ -92,7 +93,7 @@ def contact_forces_frictionless(x, y, vx, vy, pair_i, pair_j, n_pairs, pair_shif
     the index of a pair overlapping beyond the bound (r**2 < deep2 * r_c**2), or -1."""
     fx[:] = 0.0
     fy[:] = 0.0
-    return frictionless_forces(x, y, vx, vy, pair_i, pair_j, n_pairs, pair_shift, pair_rc2,
+    return frictionless_forces(x, y, vx, vy, pair_i, pair_j, 0, n_pairs, pair_shift, pair_rc2,
                                pair_sig2, gamma_n, deep2, fx, fy)
 
 
@@ -103,5 +104,6 @@ def contact_forces_frictional(x, y, vx, vy, omega, pair_i, pair_j, n_pairs, pair
     fx[:] = 0.0
     fy[:] = 0.0
     torque[:] = 0.0
-    return frictional_forces(x, y, vx, vy, omega, pair_i, pair_j, n_pairs, pair_shift, pair_rc2,
-                             pair_sig2, pair_frac, gamma_n, gamma_s, mu, deep2, fx, fy, torque)
+    return frictional_forces(x, y, vx, vy, omega, pair_i, pair_j, 0, n_pairs, pair_shift,
+                             pair_rc2, pair_sig2, pair_frac, gamma_n, gamma_s, mu, deep2, fx, fy,
+                             torque)

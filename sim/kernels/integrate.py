@@ -34,7 +34,7 @@ N_LAYER_SUMS = 5
 
 
 @helper
-def kick_frictionless(vx, vy, fx, fy, inv_mass, n_mobile, gx, gy, half_dt, finish, start_next,
+def kick_frictionless(vx, vy, fx, fy, inv_mass, g0, g1, gx, gy, half_dt, finish, start_next,
                       accumulate, y, grain_area, is_large, inv_layer_width, n_layers,
                       layer_sums, predict, vdx, vdy):
     """finish: closing half kick; accumulate: add full-step values to the layer sums;
@@ -42,8 +42,8 @@ def kick_frictionless(vx, vy, fx, fy, inv_mass, n_mobile, gx, gy, half_dt, finis
     velocity the next force evaluation damps with, vd (with ``predict`` the estimate
     v(t + dt) = v(t + dt/2) + dt/2 a(t); without, vd is v itself: the caller passes the
     velocity arrays as vd), and f zeroed for that evaluation (the base disks' entries are
-    zeroed by the caller)."""
-    for i in range(n_mobile):
+    zeroed by the caller). Grains g0 <= i < g1 (all mobile grains, or one thread's block)."""
+    for i in range(g0, g1):
         ax = half_dt * (fx[i] * inv_mass[i] + gx)
         ay = half_dt * (fy[i] * inv_mass[i] + gy)
         if finish:
@@ -67,11 +67,11 @@ def kick_frictionless(vx, vy, fx, fy, inv_mass, n_mobile, gx, gy, half_dt, finis
 
 
 @helper
-def kick_frictional(vx, vy, omega, fx, fy, torque, inv_mass, inv_inertia, n_mobile, gx, gy,
+def kick_frictional(vx, vy, omega, fx, fy, torque, inv_mass, inv_inertia, g0, g1, gx, gy,
                     half_dt, finish, start_next, accumulate, y, grain_area, is_large, inv_layer_width,
                     n_layers, layer_sums, predict, vdx, vdy, wd):
     """As `kick_frictionless`, with the spin kicked alongside the velocity."""
-    for i in range(n_mobile):
+    for i in range(g0, g1):
         ax = half_dt * (fx[i] * inv_mass[i] + gx)
         ay = half_dt * (fy[i] * inv_mass[i] + gy)
         aw = half_dt * torque[i] * inv_inertia[i]
@@ -108,12 +108,37 @@ def drift(x, y, vx, vy, image_x, x_ref, y_ref, radius, n_mobile, period, dt, top
     Also stores in disp_range the half range (x, y) of the displacements since the last
     neighbour build, fixed base disks (displacement 0) included when has_fixed.
     """
+    status, bad, lo_x, hi_x, lo_y, hi_y = drift_block(
+        x, y, vx, vy, image_x, x_ref, y_ref, radius, 0, n_mobile, period, dt, top, use_top,
+        use_base, max_step_fraction, predict, vdy)
+    if status != OK:
+        diag[1] = bad
+    store_range(disp_range, has_fixed, lo_x, hi_x, lo_y, hi_y)
+    return status
+
+
+@helper
+def store_range(disp_range, has_fixed, lo_x, hi_x, lo_y, hi_y):
+    """disp_range = half range of the displacements (fixed disks count as 0 when present)."""
+    if has_fixed:
+        lo_x, hi_x = min(lo_x, 0.0), max(hi_x, 0.0)
+        lo_y, hi_y = min(lo_y, 0.0), max(hi_y, 0.0)
+    disp_range[0] = 0.5 * (hi_x - lo_x)
+    disp_range[1] = 0.5 * (hi_y - lo_y)
+
+
+@helper
+def drift_block(x, y, vx, vy, image_x, x_ref, y_ref, radius, g0, g1, period, dt, top, use_top,
+                use_base, max_step_fraction, predict, vdy):
+    """The drift of grains g0 <= i < g1: returns (status, first bad grain or -1, and the
+    lowest and highest x and y displacement since the last build)."""
     status = OK
-    lo_x = 0.0 if has_fixed else np.inf
-    hi_x = 0.0 if has_fixed else -np.inf
-    lo_y = lo_x
-    hi_y = hi_x
-    for i in range(n_mobile):
+    bad = -1
+    lo_x = np.inf
+    hi_x = -np.inf
+    lo_y = np.inf
+    hi_y = -np.inf
+    for i in range(g0, g1):
         sx = dt * vx[i]
         sy = dt * vy[i]
         xi = x[i] + sx
@@ -121,12 +146,12 @@ def drift(x, y, vx, vy, image_x, x_ref, y_ref, radius, n_mobile, period, dt, top
         if not (math.isfinite(xi) and math.isfinite(yi)):
             if status == OK:
                 status = NONFINITE
-                diag[1] = i
+                bad = i
             continue
         lim = max_step_fraction * radius[i]
         if sx * sx + sy * sy > lim * lim and status == OK:
             status = TOO_FAST
-            diag[1] = i
+            bad = i
         if use_top:
             ceiling = top - radius[i]
             if yi > ceiling:
@@ -137,7 +162,7 @@ def drift(x, y, vx, vy, image_x, x_ref, y_ref, radius, n_mobile, period, dt, top
                         vdy[i] = -vdy[i]
         if use_base and yi < 0.0 and status == OK:
             status = BELOW_BASE
-            diag[1] = i
+            bad = i
         x[i] = xi
         y[i] = yi
         dx = xi + image_x[i] * period - x_ref[i]
@@ -146,6 +171,4 @@ def drift(x, y, vx, vy, image_x, x_ref, y_ref, radius, n_mobile, period, dt, top
         hi_x = max(hi_x, dx)
         lo_y = min(lo_y, dy)
         hi_y = max(hi_y, dy)
-    disp_range[0] = 0.5 * (hi_x - lo_x)
-    disp_range[1] = 0.5 * (hi_y - lo_y)
-    return status
+    return status, bad, lo_x, hi_x, lo_y, hi_y

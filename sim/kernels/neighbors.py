@@ -14,7 +14,7 @@ stored as (min, max) index.
 
 import math
 
-from sim.kernels._jit import inline, kernel
+from sim.kernels._jit import helper, inline, kernel
 from sim.kernels.pairs import min_image, nearest_image
 
 SIGMA_PER_RADIUS = 2.0 * 2.0 ** (-1.0 / 6.0)  # sigma = 2**(-1/6) d = 2**(5/6) R
@@ -96,6 +96,19 @@ def build_pairs(x, y, image_x, radius, n_mobile, period, skin, small_radius, max
         Output, per pair: x_i - x_j + shift is the nearest-image separation; the squared
         contact distance (R_i + R_j)**2; sigma_ij**2; R_i / (R_i + R_j).
     """
+    n_cols, n_rows, big_span = sort_into_cells(x, y, image_x, radius, n_mobile, period, skin,
+                                               small_radius, max_radius, cell_of, cell_start,
+                                               cell_fill, cell_items)
+    return search_columns(0, n_cols, 0, pair_i.size, x, y, radius, n_mobile, period, skin,
+                          small_radius, n_cols, n_rows, big_span, cell_start, cell_items, pair_i,
+                          pair_j, pair_shift, pair_rc2, pair_sig2, pair_frac)
+
+
+@helper
+def sort_into_cells(x, y, image_x, radius, n_mobile, period, skin, small_radius, max_radius,
+                    cell_of, cell_start, cell_fill, cell_items):
+    """Wrap x and sort the grains into cells (cell_start, cell_items); returns the grid
+    (n_cols, n_rows, big_span: the big grains' stencil half-width in cells)."""
     n = x.size
     for i in range(n_mobile):
         if x[i] >= period or x[i] < 0.0:
@@ -123,11 +136,13 @@ def build_pairs(x, y, image_x, radius, n_mobile, period, skin, small_radius, max
         n_rows = max_rows
     n_cells = n_rows * n_cols
 
-    # counting sort of grains into cells
+    # counting sort of grains into cells, numbered column by column (cell = col * n_rows +
+    # row): a long chute has far more columns than rows, so neighbours stay close in
+    # cell_items, and in memory once the engine sorts the grains into this order
     for c in range(n_cells + 1):
         cell_start[c] = 0
     for i in range(n):
-        c = _cell_row(y[i], y_lo, cell_w, n_rows) * n_cols + _cell_col(x[i], cell_w, n_cols)
+        c = _cell_col(x[i], cell_w, n_cols) * n_rows + _cell_row(y[i], y_lo, cell_w, n_rows)
         cell_of[i] = c
         cell_start[c + 1] += 1
     for c in range(n_cells):
@@ -139,12 +154,23 @@ def build_pairs(x, y, image_x, radius, n_mobile, period, skin, small_radius, max
         cell_items[cell_fill[c]] = i
         cell_fill[c] += 1
 
-    cap = pair_i.size
-    n_pairs = 0
+    return n_cols, n_rows, big_span
+
+
+@helper
+def search_columns(col0, col1, out0, out_cap, x, y, radius, n_mobile, period, skin, small_radius,
+                   n_cols, n_rows, big_span, cell_start, cell_items, pair_i, pair_j, pair_shift,
+                   pair_rc2, pair_sig2, pair_frac):
+    """The pairs whose first grain (in visiting order) lies in cell columns col0 <= c < col1,
+    stored from index out0 on, at most out_cap of them; returns how many were found.
+    Reads the cells only, so disjoint column ranges can be searched at once."""
+    cell_w = cell_width(period, skin, small_radius)
+    cap = out0 + out_cap
+    n_pairs = out0
     # Cells are visited in order, which keeps the j accesses of consecutive pairs close.
-    for row in range(n_rows):
-        for col in range(n_cols):
-            cell = row * n_cols + col
+    for col in range(col0, col1):
+        for row in range(n_rows):
+            cell = col * n_rows + row
             for a in range(cell_start[cell], cell_start[cell + 1]):
                 i = cell_items[a]
                 xi = x[i]
@@ -156,7 +182,7 @@ def build_pairs(x, y, image_x, radius, n_mobile, period, skin, small_radius, max
                     for r_o in range(max(row - big_span, 0), min(row + big_span + 1, n_rows)):
                         for dc in range(-big_span, big_span + 1):
                             c_o = (col + dc) % n_cols
-                            other = r_o * n_cols + c_o
+                            other = c_o * n_rows + r_o
                             for b in range(cell_start[other], cell_start[other + 1]):
                                 j = cell_items[b]
                                 if j == i or (radius[j] > small_radius and j < i):
@@ -186,7 +212,7 @@ def build_pairs(x, y, image_x, radius, n_mobile, period, skin, small_radius, max
                             c_o += n_cols
                         elif c_o >= n_cols:
                             c_o -= n_cols
-                        other = r_o * n_cols + c_o
+                        other = c_o * n_rows + r_o
                         b0 = cell_start[other]
                     for b in range(b0, cell_start[other + 1]):
                         j = cell_items[b]
@@ -200,7 +226,8 @@ def build_pairs(x, y, image_x, radius, n_mobile, period, skin, small_radius, max
                                 _store_pair(i, j, x, radius, period, n_pairs, pair_i, pair_j,
                                             pair_shift, pair_rc2, pair_sig2, pair_frac)
                             n_pairs += 1
-    return n_pairs
+    return n_pairs - out0
+
 
 
 @kernel

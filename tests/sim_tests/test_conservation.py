@@ -134,7 +134,7 @@ def test_momentum_and_angular_momentum_conserved_in_free_collisions(gamma_n, mu,
     assert_no_initial_contacts(eng)
     origin = (0.5 * FREE_SPAN, 6.0)
     P0, P_scale, L0, L_scale = _momenta(eng, origin)
-    w0 = eng.state.omega[: eng.state.n_mobile].copy()
+    w0 = eng.in_grain_order(eng.state.omega)
     worst_P = worst_L = 0.0
     for _ in range(20):
         eng.advance(500)
@@ -144,7 +144,7 @@ def test_momentum_and_angular_momentum_conserved_in_free_collisions(gamma_n, mu,
         worst_L = max(worst_L, abs(Lt - L0) / L_scale)
     s = eng.state
     assert np.any(s.image_x[: s.n_mobile] != 0), "no grain crossed the periodic boundary"
-    assert np.max(np.abs(s.omega[: s.n_mobile] - w0)) > 0.1, "no frictional collision happened"
+    assert np.max(np.abs(eng.in_grain_order(s.omega) - w0)) > 0.1, "no frictional collision happened"
     assert worst_P < 1e-12, f"relative momentum change {worst_P:.2e}"
     assert worst_L < 1e-10, f"relative angular momentum change {worst_L:.2e}"
 
@@ -155,10 +155,10 @@ def test_angular_momentum_about_any_fixed_point():
     eng = Engine(make_scene(grains, dt=5e-5, gamma_n=30.0, length=FREE_LENGTH))
     origins = [(0.0, 0.0), (-40.0, 17.0), (6.0, 6.0)]
     before = [_momenta(eng, o) for o in origins]
-    w0 = eng.state.omega[: eng.state.n_mobile].copy()
+    w0 = eng.in_grain_order(eng.state.omega)
     eng.advance(20000)
     _pairs_consistent_with_unwrapped(eng)
-    assert np.max(np.abs(eng.state.omega[: eng.state.n_mobile] - w0)) > 0.1
+    assert np.max(np.abs(eng.in_grain_order(eng.state.omega) - w0)) > 0.1
     for o, (P0, _, L0, Ls) in zip(origins, before):
         _, _, Lt, _ = _momenta(eng, o)
         assert abs(Lt - L0) < 1e-10 * Ls, (o, Lt - L0)
@@ -278,17 +278,16 @@ def test_frictionless_variant_equals_frictional_kernel_with_mu0(gamma_n):
     control = Engine(make_scene(grains, rotation=True, mu=0.5, **kw))
     assert not plain.rotating and plain.state.omega is None
     assert_no_initial_contacts(plain)
-    w0 = zero.state.omega.copy()
-    m = plain.state.n_mobile
+    w0 = zero.in_grain_order(zero.state.omega)
     for _ in range(5):
         for e in (plain, zero, control):
             e.advance(1000)
-        a, b = plain.state, zero.state
-        for q in ("x", "y", "vx", "vy"):
-            np.testing.assert_allclose(getattr(b, q)[:m], getattr(a, q)[:m], rtol=0, atol=1e-12,
+        for q in ("x", "y", "vx", "vy", "image_x"):  # in grain-id order: storage is re-sorted
+            got, want = (e.in_grain_order(getattr(e.state, q)) for e in (zero, plain))
+            np.testing.assert_allclose(got, want, rtol=0, atol=1e-12,
                                        err_msg=f"{q} at step {plain.step}")
-        np.testing.assert_array_equal(b.image_x, a.image_x)
-        np.testing.assert_array_equal(b.omega, w0)  # no torque without the transverse force
+        np.testing.assert_array_equal(zero.in_grain_order(zero.state.omega), w0)  # no torque
     # the comparison is not vacuous: friction changes the trajectory
-    assert np.max(np.abs(control.state.vx[:m] - plain.state.vx[:m])) > 1e-3
-    assert np.max(np.abs(control.state.omega[:m] - w0[:m])) > 1e-2
+    vx_c, vx_p = (e.in_grain_order(e.state.vx) for e in (control, plain))
+    assert np.max(np.abs(vx_c - vx_p)) > 1e-3
+    assert np.max(np.abs(control.in_grain_order(control.state.omega) - w0)) > 1e-2

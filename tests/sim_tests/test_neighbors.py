@@ -70,11 +70,14 @@ def test_pairs_across_the_periodic_edge_explicit():
     assert _engine_pairs(eng) == {(0, 1)} == _brute(eng)
 
 
-def test_overflow_grows_the_buffer_and_resumes_the_same_trajectory():
-    """A pair buffer that overflows inside the kernel is grown and the interrupted step
-    resumes at its rebuild: the trajectory is bit-identical to one that never overflowed."""
-    eng = Engine(scene_from_dict(small_scene_data()))
-    ref = Engine(scene_from_dict(small_scene_data()))
+@pytest.mark.parametrize("threads", [1, 2])
+def test_overflow_grows_the_buffer_and_resumes_the_same_trajectory(threads):
+    """A pair buffer that overflows inside the kernel (serial or parallel) is grown and the
+    interrupted step resumes at its rebuild: the trajectory is bit-identical to one that
+    never overflowed. (No re-sorting: its rebuild, outside the kernel, would grow it.)"""
+    data = small_scene_data(neighbor={"sort_interval": 0}, parallel={"threads": threads})
+    eng = Engine(scene_from_dict(data))
+    ref = Engine(scene_from_dict(data))
     eng.advance(1000)
     ref.advance(1000)
     n = int(eng._n_pairs[0])
