@@ -105,11 +105,14 @@ def main(argv=None):
     args = p.parse_args(argv)
     base = {"protocol": {"settle_steps": args.settle}}
     norot = merge(base, {"contact": {"rotation": False}})
+    glob = {"neighbor": {"rebuild_criterion": "global"}}
     variants = [("b20 rotation", base, False), ("b20 no rotation", norot, False),
                 ("b20 rotation before", base, True), ("b20 no rotation before", norot, True),
-                ("b20 rotation no profiles", base, False)]
+                ("b20 rotation no profiles", base, False),
+                ("b20 rotation global", merge(base, glob), False),
+                ("b20 no rotation global", merge(norot, glob), False)]
     if args.no_baseline:
-        variants = [variants[k] for k in (0, 1, 4)]
+        variants = [variants[k] for k in (0, 1, 4, 5, 6)]
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         cases = [Case(name, data, Path(tmp), args.settle, args.develop, baseline=b,
@@ -151,11 +154,15 @@ def main(argv=None):
           f"flow steps; 'forces', 'pairs' = share of a step; 'output' = share of the run time at "
           f"output.interval = {cases[0].scene.output.interval})", file=sys.stderr)
     by = {r[0]: r for r in rows}
+    pairs = [("local rebuild criterion", name + " global", name)
+             for name in ("b20 rotation", "b20 no rotation")]
     if not args.no_baseline:
-        print(f"\n{'scene':24s} {'before ns':>9s} {'after ns':>9s} {'after/before':>12s}")
-        for name in ("b20 rotation", "b20 no rotation"):
-            b, a = by[name + " before"][3], by[name][3]
-            print(f"{name:24s} {b:9.1f} {a:9.1f} {a / b:12.3f}")
+        pairs += [("all of issue 5 so far", name + " before", name)
+                  for name in ("b20 rotation", "b20 no rotation")]
+    print(f"\n{'change':24s} {'scene':17s} {'before ns':>9s} {'after ns':>9s} {'after/before':>12s}")
+    for change, before, after in pairs:
+        b, a = by[before][3], by[after][3]
+        print(f"{change:24s} {after:17s} {b:9.1f} {a:9.1f} {a / b:12.3f}")
     if args.scaling:
         scaling(args.repeats, args.settle, args.develop)
     if args.threads:

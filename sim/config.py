@@ -114,12 +114,19 @@ class Output:
     grain_fields: tuple[str, ...] = GRAIN_FIELDS  # per-grain series to write
 
 
+REBUILD_CRITERIA = ("local", "global")
+
+
 @dataclass(frozen=True, kw_only=True)
 class Neighbor:
     skin: float = 0.3            # Verlet skin; rebuilt when the displacements' half range
                                  # exceeds skin/2 (sim.kernels.neighbors)
     sort_interval: int = 1000    # steps between re-sorting the grains into cell order in
                                  # memory (sim.engine: keeps long chutes cache-friendly); 0: never
+    # when to rebuild: "local", when grains in neighbouring height bands have moved apart
+    # by skin/2 (sim.kernels.integrate.rebuild_range), or "global", by the spread of all
+    # displacements (the classic criterion: rebuilds twice as often in the base flow)
+    rebuild_criterion: str = "local"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -477,6 +484,9 @@ def validate_scene(scene: Scene) -> None:
     _range(p, "output.profile_stride", o.profile_stride, 1, 10**9)
     _range(p, "neighbor.skin", nb.skin, 0.01, 5.0)
     _range(p, "neighbor.sort_interval", nb.sort_interval, 0, 10**12)
+    if nb.rebuild_criterion not in REBUILD_CRITERIA:
+        p.append(f'neighbor.rebuild_criterion = "{nb.rebuild_criterion}" must be one of '
+                 f'{", ".join(REBUILD_CRITERIA)}')
     _range(p, "parallel.threads", scene.parallel.threads, 1, 256)
     if p:  # the derived checks below need sane numbers
         raise ConfigError(p)

@@ -83,6 +83,13 @@ class Engine:
         self._x_ref = np.zeros(self.state.n_mobile)
         self._y_ref = np.zeros(self.state.n_mobile)
         self._disp_range = np.zeros(2)  # half range of displacements since the build
+        # height bands of the rebuild criterion (sim.kernels.integrate.rebuild_range): at
+        # least the largest contact distance + 2 skins high; "global" is a single band
+        band_h = 2.0 * float(self.state.radius.max()) + 2.0 * scene.neighbor.skin
+        local = scene.neighbor.rebuild_criterion == "local"
+        self._inv_band_h = 1.0 / band_h if local else 0.0
+        n_bands = int(math.ceil(ch.height / band_h)) + 1 if local else 1
+        self._band_range = np.zeros((n_bands, 4))
         self._grain_area = np.pi * self.state.radius ** 2  # for the area-fraction profile
         # velocities the damping forces see (sim.kernels.integrate); 0 for base disks
         self._predict = scene.protocol.damping_velocity == "predicted"
@@ -135,7 +142,8 @@ class Engine:
             return
         self._slab_start = np.zeros(3 * k + 1, np.int64)
         self._deep_out = np.zeros(3 * k, np.int64)
-        self._block_out = np.zeros((threads, 6))  # one block of grains a thread
+        self._block_status = np.zeros((threads, 2), np.int64)  # one block of grains a thread
+        self._band_parts = np.zeros((threads,) + self._band_range.shape)
         self._layer_parts = np.zeros((threads, self.n_layers, N_LAYER_SUMS))
         numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
 
@@ -308,11 +316,11 @@ class Engine:
                 s.radius, s.inv_mass, s.inv_inertia if self.rotating else none, s.is_large,
                 self._grain_area, s.n_mobile, self._predict, self.rotating, *self._pair_arrays,
                 self._n_pairs, self._cell_of, self._cell_start, self._cell_fill, self._cell_items,
-                self._disp_range, ch.length, ch.height, ch.top_wall, ch.base, c.gamma_n,
-                c.gamma_s, c.mu, self.gx, self.gy, sc.protocol.dt, sc.neighbor.skin,
-                self.small_radius, self.max_radius, MAX_STEP_FRACTION, self._deep2,
-                *common_tail, self._layer_sums, self._layer_parts, self._block_out,
-                self._slab_start, self._deep_out, self._profile_steps, n_steps, resume,
+                self._disp_range, self._band_range, self._inv_band_h, ch.length, ch.height,
+                ch.top_wall, ch.base, c.gamma_n, c.gamma_s, c.mu, self.gx, self.gy,
+                sc.protocol.dt, sc.neighbor.skin, self.small_radius, self.max_radius,
+                MAX_STEP_FRACTION, self._deep2, *common_tail, self._layer_sums,
+                self._layer_parts, self._block_status, self._band_parts, self._slab_start, self._deep_out, self._profile_steps, n_steps, resume,
                 self._diag)
         elif self.rotating:
             status, done = advance_frictional(
@@ -321,7 +329,7 @@ class Engine:
                 s.inv_inertia, s.is_large, self._grain_area, s.n_mobile, self._predict, *self._pair_arrays,
                 self._n_pairs, self._cell_of,
                 self._cell_start, self._cell_fill, self._cell_items, self._disp_range,
-                ch.length, ch.height, ch.top_wall, ch.base, c.gamma_n, c.gamma_s, c.mu,
+                self._band_range, self._inv_band_h, ch.length, ch.height, ch.top_wall, ch.base, c.gamma_n, c.gamma_s, c.mu,
                 self.gx, self.gy, sc.protocol.dt, sc.neighbor.skin, self.small_radius,
                 self.max_radius,
                 MAX_STEP_FRACTION, self._deep2, *common_tail, self._layer_sums,
@@ -331,7 +339,8 @@ class Engine:
                 s.x, s.y, s.vx, s.vy, self._vdx, self._vdy, s.fx, s.fy, s.image_x, self._x_ref,
                 self._y_ref, s.radius, s.inv_mass, s.is_large, self._grain_area, s.n_mobile, self._predict,
                 *self._pair_arrays, self._n_pairs, self._cell_of, self._cell_start, self._cell_fill,
-                self._cell_items, self._disp_range, ch.length, ch.height, ch.top_wall, ch.base, c.gamma_n,
+                self._cell_items, self._disp_range, self._band_range, self._inv_band_h,
+                ch.length, ch.height, ch.top_wall, ch.base, c.gamma_n,
                 self.gx, self.gy, sc.protocol.dt, sc.neighbor.skin, self.small_radius,
                 self.max_radius,
                 MAX_STEP_FRACTION, self._deep2, *common_tail, self._layer_sums,

@@ -10,8 +10,33 @@ reciprocal approximations, no-NaN assumptions) stay off.
 """
 
 import functools
+import hashlib
+import os
+from pathlib import Path
 
 import numba
+
+
+def _versioned_cache_dir() -> str:
+    """A cache folder per version of the kernel sources.
+
+    Numba keys a cached function on its own file's timestamp only: a kernel whose callee
+    (an inline law, a helper in another module) was edited would load stale machine code.
+    Putting the cache in a folder named after a hash of every file in sim/kernels makes any
+    edit compile afresh. The base is NUMBA_CACHE_DIR when set, else this package's
+    __pycache__ (or the user's cache folder when that is not writable).
+    """
+    here = Path(__file__).resolve().parent
+    digest = hashlib.sha256(b"".join(p.read_bytes() for p in sorted(here.glob("*.py"))))
+    base = numba.config.CACHE_DIR
+    if not base:
+        base = here / "__pycache__"
+        if not os.access(here, os.W_OK):
+            base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "chute_segregation"
+    return str(Path(base) / f"kernels-{digest.hexdigest()[:16]}")
+
+
+numba.config.CACHE_DIR = _versioned_cache_dir()  # before any kernel below is declared
 
 FASTMATH = {"contract"}
 

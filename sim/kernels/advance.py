@@ -46,7 +46,7 @@ def _deep_overlap(diag, pair_i, pair_j, k, step, n_pairs_io, n_pairs):
 def advance_frictionless(
         x, y, vx, vy, vdx, vdy, fx, fy, image_x, x_ref, y_ref, radius, inv_mass, is_large, grain_area,
         n_mobile, predict, pair_i, pair_j, pair_shift, pair_rc2, pair_sig2, pair_frac, n_pairs_io,
-        cell_of, cell_start, cell_fill, cell_items, disp_range,
+        cell_of, cell_start, cell_fill, cell_items, disp_range, band_range, inv_band_h,
         period, top, use_top, use_base, gamma_n, gx, gy, dt, skin, small_radius, max_radius, max_step_fraction, deep2,
         layer_width, n_layers, profile_stride, step0, layer_sums,
         n_profile_steps, n_steps, resume, diag):
@@ -64,7 +64,7 @@ def advance_frictionless(
                           layer_sums, predict, vdx, vdy)
         st = drift(x, y, vx, vy, image_x, x_ref, y_ref, radius, n_mobile, period, dt, top,
                    use_top, use_base, max_step_fraction, has_fixed, disp_range, diag,
-                   predict, vdy)
+                   predict, vdy, band_range, inv_band_h)
         if st != OK:
             diag[DIAG_STATUS] = st
             diag[DIAG_STEP] = step0
@@ -102,7 +102,7 @@ def advance_frictionless(
             break
         st = drift(x, y, vx, vy, image_x, x_ref, y_ref, radius, n_mobile, period, dt, top,
                    use_top, use_base, max_step_fraction, has_fixed, disp_range, diag,
-                   predict, vdy)
+                   predict, vdy, band_range, inv_band_h)
         if st != OK:
             diag[DIAG_STATUS] = st
             diag[DIAG_STEP] = step0 + s + 1
@@ -118,7 +118,7 @@ def advance_frictional(
         x, y, vx, vy, omega, vdx, vdy, wd, fx, fy, torque, image_x, x_ref, y_ref, radius,
         inv_mass, inv_inertia, is_large, grain_area, n_mobile, predict, pair_i, pair_j, pair_shift, pair_rc2,
         pair_sig2, pair_frac, n_pairs_io, cell_of, cell_start, cell_fill, cell_items, disp_range,
-        period, top, use_top, use_base, gamma_n, gamma_s, mu, gx, gy, dt, skin, small_radius, max_radius,
+        band_range, inv_band_h, period, top, use_top, use_base, gamma_n, gamma_s, mu, gx, gy, dt, skin, small_radius, max_radius,
         max_step_fraction, deep2, layer_width, n_layers, profile_stride, step0,
         layer_sums, n_profile_steps, n_steps, resume, diag):
     if n_steps <= 0:
@@ -136,7 +136,7 @@ def advance_frictional(
                         vdx, vdy, wd)
         st = drift(x, y, vx, vy, image_x, x_ref, y_ref, radius, n_mobile, period, dt, top,
                    use_top, use_base, max_step_fraction, has_fixed, disp_range, diag,
-                   predict, vdy)
+                   predict, vdy, band_range, inv_band_h)
         if st != OK:
             diag[DIAG_STATUS] = st
             diag[DIAG_STEP] = step0
@@ -177,7 +177,7 @@ def advance_frictional(
             break
         st = drift(x, y, vx, vy, image_x, x_ref, y_ref, radius, n_mobile, period, dt, top,
                    use_top, use_base, max_step_fraction, has_fixed, disp_range, diag,
-                   predict, vdy)
+                   predict, vdy, band_range, inv_band_h)
         if st != OK:
             diag[DIAG_STATUS] = st
             diag[DIAG_STEP] = step0 + s + 1

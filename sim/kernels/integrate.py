@@ -102,42 +102,86 @@ def kick_frictional(vx, vy, omega, fx, fy, torque, inv_mass, inv_inertia, g0, g1
 
 @helper
 def drift(x, y, vx, vy, image_x, x_ref, y_ref, radius, n_mobile, period, dt, top, use_top,
-          use_base, max_step_fraction, has_fixed, disp_range, diag, predict, vdy):
+          use_base, max_step_fraction, has_fixed, disp_range, diag, predict, vdy, band_range,
+          inv_band_h):
     """x += dt v with the top wall and the checks; returns a status bit (OK when all is well).
 
     Also stores in disp_range the half range (x, y) of the displacements since the last
-    neighbour build, fixed base disks (displacement 0) included when has_fixed.
+    neighbour build that decides the next rebuild (`rebuild_range`); band_range is its work
+    array.
     """
-    status, bad, lo_x, hi_x, lo_y, hi_y = drift_block(
-        x, y, vx, vy, image_x, x_ref, y_ref, radius, 0, n_mobile, period, dt, top, use_top,
-        use_base, max_step_fraction, predict, vdy)
+    reset_bands(band_range)
+    status, bad = drift_block(x, y, vx, vy, image_x, x_ref, y_ref, radius, 0, n_mobile, period,
+                              dt, top, use_top, use_base, max_step_fraction, predict, vdy,
+                              band_range, inv_band_h)
     if status != OK:
         diag[1] = bad
-    store_range(disp_range, has_fixed, lo_x, hi_x, lo_y, hi_y)
+    rebuild_range(band_range, has_fixed, disp_range)
     return status
 
 
 @helper
-def store_range(disp_range, has_fixed, lo_x, hi_x, lo_y, hi_y):
-    """disp_range = half range of the displacements (fixed disks count as 0 when present)."""
-    if has_fixed:
-        lo_x, hi_x = min(lo_x, 0.0), max(hi_x, 0.0)
-        lo_y, hi_y = min(lo_y, 0.0), max(hi_y, 0.0)
-    disp_range[0] = 0.5 * (hi_x - lo_x)
-    disp_range[1] = 0.5 * (hi_y - lo_y)
+def reset_bands(band_range):
+    for b in range(band_range.shape[0]):
+        band_range[b, 0] = np.inf
+        band_range[b, 1] = -np.inf
+        band_range[b, 2] = np.inf
+        band_range[b, 3] = -np.inf
+
+
+@helper
+def rebuild_range(band_range, has_fixed, disp_range):
+    """The half range (x, y) of the displacements that must stay below skin / 2.
+
+    The grains are grouped in bands by their height at the build, each band at least
+    rc_max + 2 skin high (the engine sizes them). For two grains in the same or adjacent
+    non-empty bands, |d_i - d_j| <= 2 |(hx, hy)| of the union of the two bands (its
+    midpoint lies within the half range of both); two grains k non-empty bands apart were
+    at least (k - 1) band heights apart at the build and have moved by less than k skins
+    relative to each other, so they cannot have come into contact unlisted. The worst union
+    of neighbouring bands therefore decides. In a sheared flow that is the shear across two
+    bands, not across the whole depth: rebuilds are rarer. One band is the classic global
+    criterion. Fixed base disks (displacement 0) belong to band 0.
+    """
+    best = -1.0
+    prev = -1
+    for b in range(band_range.shape[0]):
+        lo_x, hi_x = band_range[b, 0], band_range[b, 1]
+        lo_y, hi_y = band_range[b, 2], band_range[b, 3]
+        if b == 0 and has_fixed:
+            lo_x, hi_x = min(lo_x, 0.0), max(hi_x, 0.0)
+            lo_y, hi_y = min(lo_y, 0.0), max(hi_y, 0.0)
+        if lo_x > hi_x:  # no grain in this band
+            continue
+        if prev >= 0:
+            p_lo_x, p_hi_x = band_range[prev, 0], band_range[prev, 1]
+            p_lo_y, p_hi_y = band_range[prev, 2], band_range[prev, 3]
+            if prev == 0 and has_fixed:
+                p_lo_x, p_hi_x = min(p_lo_x, 0.0), max(p_hi_x, 0.0)
+                p_lo_y, p_hi_y = min(p_lo_y, 0.0), max(p_hi_y, 0.0)
+            lo_x, hi_x = min(lo_x, p_lo_x), max(hi_x, p_hi_x)
+            lo_y, hi_y = min(lo_y, p_lo_y), max(hi_y, p_hi_y)
+        hx = 0.5 * (hi_x - lo_x)
+        hy = 0.5 * (hi_y - lo_y)
+        if hx * hx + hy * hy > best:
+            best = hx * hx + hy * hy
+            disp_range[0] = hx
+            disp_range[1] = hy
+        prev = b
+    if best < 0.0:  # no grain at all
+        disp_range[0] = 0.0
+        disp_range[1] = 0.0
 
 
 @helper
 def drift_block(x, y, vx, vy, image_x, x_ref, y_ref, radius, g0, g1, period, dt, top, use_top,
-                use_base, max_step_fraction, predict, vdy):
-    """The drift of grains g0 <= i < g1: returns (status, first bad grain or -1, and the
-    lowest and highest x and y displacement since the last build)."""
+                use_base, max_step_fraction, predict, vdy, band_range, inv_band_h):
+    """The drift of grains g0 <= i < g1: returns (status, first bad grain or -1), and widens
+    band_range[band] (lowest and highest x and y displacement since the last build) with
+    each grain's, its band being its height at the build times inv_band_h."""
     status = OK
     bad = -1
-    lo_x = np.inf
-    hi_x = -np.inf
-    lo_y = np.inf
-    hi_y = -np.inf
+    top_band = band_range.shape[0] - 1
     for i in range(g0, g1):
         sx = dt * vx[i]
         sy = dt * vy[i]
@@ -167,8 +211,9 @@ def drift_block(x, y, vx, vy, image_x, x_ref, y_ref, radius, g0, g1, period, dt,
         y[i] = yi
         dx = xi + image_x[i] * period - x_ref[i]
         dy = yi - y_ref[i]
-        lo_x = min(lo_x, dx)
-        hi_x = max(hi_x, dx)
-        lo_y = min(lo_y, dy)
-        hi_y = max(hi_y, dy)
-    return status, bad, lo_x, hi_x, lo_y, hi_y
+        band = min(max(int(y_ref[i] * inv_band_h), 0), top_band)
+        band_range[band, 0] = min(band_range[band, 0], dx)
+        band_range[band, 1] = max(band_range[band, 1], dx)
+        band_range[band, 2] = min(band_range[band, 2], dy)
+        band_range[band, 3] = max(band_range[band, 3], dy)
+    return status, bad

@@ -5,7 +5,7 @@ changes is who adds what, in which order:
 
 - grains are split into ``n_blocks`` contiguous blocks: the closing kick, the opening kick
   and the drift of a block run on one thread, sub-block by sub-block (each block keeps its
-  own layer-profile sums and displacement range, combined afterwards in block order);
+  own layer-profile sums and displacement bands, combined afterwards in block order);
 - pairs are split by the cell column of their first grain into ``n_slabs`` slabs of
   columns (a multiple of 3, each slab at least as wide as the pair stencil reaches, so a
   slab's pairs only touch grains of its own and its two neighbouring slabs). The slabs are
@@ -25,7 +25,7 @@ from numba import prange
 from sim.kernels._jit import kernel, parallel_kernel
 from sim.kernels.forces import frictional_forces, frictionless_forces
 from sim.kernels.integrate import (N_LAYER_SUMS, drift_block, kick_frictional, kick_frictionless,
-                                   store_range)
+                                   rebuild_range, reset_bands)
 from sim.kernels.neighbors import search_columns, sort_into_cells, store_reference
 from sim.kernels.status import (DEEP_OVERLAP, DIAG_GRAIN, DIAG_PAIRS_NEEDED, DIAG_PARTNER,
                                 DIAG_REBUILDS, DIAG_STATUS, DIAG_STEP, OK, PAIR_OVERFLOW)
@@ -109,17 +109,19 @@ def _kick_drift(vx, vy, omega, fx, fy, torque, inv_mass, inv_inertia, n_mobile, 
                 finish, start_next, accumulate, y, grain_area, is_large, inv_layer_width,
                 n_layers, layer_parts, layer_sums, predict, vdx, vdy, wd, rotating, do_drift,
                 x, image_x, x_ref, y_ref, radius, period, dt, top, use_top, use_base,
-                max_step_fraction, has_fixed, disp_range, diag, block_out):
+                max_step_fraction, has_fixed, disp_range, diag, block_status, band_parts,
+                band_range, inv_band_h):
     """The fused kick pass of `sim.kernels.integrate` and (do_drift) the drift, one block
-    of grains a thread; then the blocks' layer sums, statuses and displacement ranges are
+    of grains a thread; then the blocks' layer sums, statuses and displacement bands are
     combined in block order (the first bad grain is the lowest index, as in the serial
     drift). Returns the drift status."""
-    n_blocks = block_out.shape[0]
+    n_blocks = block_status.shape[0]
     for b in prange(n_blocks):
         g0 = b * n_mobile // n_blocks
         g1 = (b + 1) * n_mobile // n_blocks
         status, bad = OK, -1
-        lo_x, hi_x, lo_y, hi_y = np.inf, -np.inf, np.inf, -np.inf
+        if do_drift:
+            reset_bands(band_parts[b])
         for a0 in range(g0, g1, SUB_BLOCK):
             a1 = min(a0 + SUB_BLOCK, g1)
             if rotating:
@@ -132,19 +134,13 @@ def _kick_drift(vx, vy, omega, fx, fy, torque, inv_mass, inv_inertia, n_mobile, 
                                   start_next, accumulate, y, grain_area, is_large,
                                   inv_layer_width, n_layers, layer_parts[b], predict, vdx, vdy)
             if do_drift:
-                st, bad_a, lx, hx, ly, hy = drift_block(
-                    x, y, vx, vy, image_x, x_ref, y_ref, radius, a0, a1, period, dt, top,
-                    use_top, use_base, max_step_fraction, predict, vdy)
+                st, bad_a = drift_block(x, y, vx, vy, image_x, x_ref, y_ref, radius, a0, a1,
+                                        period, dt, top, use_top, use_base, max_step_fraction,
+                                        predict, vdy, band_parts[b], inv_band_h)
                 if status == OK and st != OK:
                     status, bad = st, bad_a
-                lo_x, hi_x = min(lo_x, lx), max(hi_x, hx)
-                lo_y, hi_y = min(lo_y, ly), max(hi_y, hy)
-        block_out[b, 0] = status
-        block_out[b, 1] = bad
-        block_out[b, 2] = lo_x
-        block_out[b, 3] = hi_x
-        block_out[b, 4] = lo_y
-        block_out[b, 5] = hi_y
+        block_status[b, 0] = status
+        block_status[b, 1] = bad
     if accumulate:
         for b in range(n_blocks):
             for layer in range(n_layers):
@@ -154,16 +150,17 @@ def _kick_drift(vx, vy, omega, fx, fy, torque, inv_mass, inv_inertia, n_mobile, 
     if not do_drift:
         return OK
     status = OK
-    lo_x, hi_x, lo_y, hi_y = np.inf, -np.inf, np.inf, -np.inf
+    reset_bands(band_range)
     for b in range(n_blocks):
-        if status == OK and block_out[b, 0] != OK:
-            status = int(block_out[b, 0])
-            diag[1] = int(block_out[b, 1])
-        lo_x = min(lo_x, block_out[b, 2])
-        hi_x = max(hi_x, block_out[b, 3])
-        lo_y = min(lo_y, block_out[b, 4])
-        hi_y = max(hi_y, block_out[b, 5])
-    store_range(disp_range, has_fixed, lo_x, hi_x, lo_y, hi_y)
+        if status == OK and block_status[b, 0] != OK:
+            status = block_status[b, 0]
+            diag[1] = block_status[b, 1]
+        for k in range(band_range.shape[0]):
+            band_range[k, 0] = min(band_range[k, 0], band_parts[b, k, 0])
+            band_range[k, 1] = max(band_range[k, 1], band_parts[b, k, 1])
+            band_range[k, 2] = min(band_range[k, 2], band_parts[b, k, 2])
+            band_range[k, 3] = max(band_range[k, 3], band_parts[b, k, 3])
+    rebuild_range(band_range, has_fixed, disp_range)
     return status
 
 
@@ -172,10 +169,10 @@ def advance_parallel(
         x, y, vx, vy, omega, vdx, vdy, wd, fx, fy, torque, image_x, x_ref, y_ref, radius,
         inv_mass, inv_inertia, is_large, grain_area, n_mobile, predict, rotating, pair_i, pair_j,
         pair_shift, pair_rc2, pair_sig2, pair_frac, n_pairs_io, cell_of, cell_start, cell_fill,
-        cell_items, disp_range, period, top, use_top, use_base, gamma_n, gamma_s, mu, gx, gy, dt,
-        skin, small_radius, max_radius, max_step_fraction, deep2, layer_width, n_layers,
-        profile_stride, step0, layer_sums, layer_parts, block_out, slab_start, deep_out,
-        n_profile_steps, n_steps, resume, diag):
+        cell_items, disp_range, band_range, inv_band_h, period, top, use_top, use_base, gamma_n,
+        gamma_s, mu, gx, gy, dt, skin, small_radius, max_radius, max_step_fraction, deep2,
+        layer_width, n_layers, profile_stride, step0, layer_sums, layer_parts, block_status,
+        band_parts, slab_start, deep_out, n_profile_steps, n_steps, resume, diag):
     """`sim.kernels.advance.advance_frictional` / `_frictionless` (``rotating``) on
     threads; the same arguments and returns plus the work arrays of the passes above.
     Without rotation omega, wd, torque and inv_inertia are unused placeholders."""
@@ -192,7 +189,8 @@ def advance_parallel(
                          half_dt, False, True, False, y, grain_area, is_large, inv_layer_width,
                          n_layers, layer_parts, layer_sums, predict, vdx, vdy, wd, rotating,
                          True, x, image_x, x_ref, y_ref, radius, period, dt, top, use_top,
-                         use_base, max_step_fraction, has_fixed, disp_range, diag, block_out)
+                         use_base, max_step_fraction, has_fixed, disp_range, diag, block_status,
+                         band_parts, band_range, inv_band_h)
         if st != OK:
             diag[DIAG_STATUS] = st
             diag[DIAG_STEP] = step0
@@ -235,7 +233,7 @@ def advance_parallel(
                          inv_layer_width, n_layers, layer_parts, layer_sums, predict, vdx, vdy,
                          wd, rotating, more, x, image_x, x_ref, y_ref, radius, period, dt, top,
                          use_top, use_base, max_step_fraction, has_fixed, disp_range, diag,
-                         block_out)
+                         block_status, band_parts, band_range, inv_band_h)
         if accumulate:
             n_profile_steps[0] += 1
         if not more:

@@ -44,6 +44,63 @@ def test_list_between_rebuilds_holds_every_contact_in_a_sheared_flow():
     assert eng.rebuilds > rebuilds  # the list was rebuilt along the way
 
 
+@pytest.mark.parametrize("sections", [
+    {"protocol": {"beta_deg": 35.0}},                                   # strong shear
+    {"grains": {"n_large": 10, "d_large": 3.0}, "chute": {"height": 80.0}},  # wide stencil
+    {"grains": {"d_small_min": 0.5}, "protocol": {"dt": 5e-4}},           # polydisperse
+    {"chute": {"base": False}, "protocol": {"gravity": True}},           # falling below y = 0
+    {"parallel": {"threads": 2}, "protocol": {"beta_deg": 35.0}},
+], ids=["shear", "big-D3", "polydisperse", "no-base", "threads"])
+def test_local_rebuild_criterion_never_misses_a_contact(sections):
+    """The height-band criterion (neighbor.rebuild_criterion = "local"), step by step: every
+    pair in contact is listed, in flows that stretch it."""
+    eng = Engine(scene_from_dict(small_scene_data(**sections), validate=False))
+    assert eng.scene.neighbor.rebuild_criterion == "local" and eng._band_range.shape[0] > 3
+    eng.advance(600)
+    eng.tilt()
+    rebuilds = eng.rebuilds
+    for _ in range(300):
+        eng.advance(3)
+        assert _contacts(eng) <= _engine_pairs(eng)
+    assert eng.rebuilds > rebuilds  # the criterion was exercised, not just the first list
+    if not eng.scene.chute.base:  # the grains fell below the bands' origin
+        assert eng.state.y[: eng.state.n_mobile].min() < 0.0
+
+
+def test_a_block_falling_onto_a_resting_layer_is_caught_by_the_band_unions():
+    """Each band alone never spreads (both layers move rigidly); only the union of the two
+    bands sees the layers close in, and it must trigger the rebuild before they touch."""
+    rest = [dict(x=0.5 + 1.25 * k, y=2.0) for k in range(16)]
+    fall = [dict(x=1.1 + 1.25 * k, y=3.5, vy=-1.0) for k in range(16)]
+    data = small_scene_data(grains={"explicit": rest + fall},
+                            chute={"base": False, "top_wall": False},
+                            protocol={"gravity": False, "settle_steps": 0},
+                            contact={"gamma_n": 0.0, "mu": 0.0})
+    eng = Engine(scene_from_dict(data))
+    assert not _contacts(eng) and not _engine_pairs(eng) & {(i, 16 + i) for i in range(16)}
+    touched = False
+    for _ in range(200):
+        eng.advance(5)
+        contacts = _contacts(eng)
+        assert contacts <= _engine_pairs(eng)
+        touched |= any(i < 16 <= j for i, j in contacts)
+    assert touched, "the layers never met: the test tested nothing"
+
+
+def test_local_criterion_rebuilds_less_often_than_the_global_one():
+    counts = {}
+    for criterion in ("local", "global"):
+        eng = Engine(scene_from_dict(small_scene_data(
+            protocol={"beta_deg": 25.0}, neighbor={"rebuild_criterion": criterion})))
+        eng.advance(1000)
+        eng.tilt()
+        eng.advance(1000)
+        r0 = eng.rebuilds
+        eng.advance(2000)
+        counts[criterion] = eng.rebuilds - r0
+    assert counts["local"] < 0.8 * counts["global"], counts
+
+
 @pytest.mark.parametrize("length", [20.0, 23.7])  # an awkward length: cells do not divide it
 def test_pair_list_equals_brute_force_after_flow(length):
     eng = Engine(scene_from_dict(small_scene_data(chute={"length": length})))
