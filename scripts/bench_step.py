@@ -106,8 +106,10 @@ def main(argv=None):
     base = {"protocol": {"settle_steps": args.settle}}
     norot = merge(base, {"contact": {"rotation": False}})
     glob = {"neighbor": {"rebuild_criterion": "global"}}
+    first = {"neighbor": {"sort_interval": 0}}  # the first kernels: storage left as placed
     variants = [("b20 rotation", base, False), ("b20 no rotation", norot, False),
-                ("b20 rotation before", base, True), ("b20 no rotation before", norot, True),
+                ("b20 rotation before", merge(base, first), True),
+                ("b20 no rotation before", merge(norot, first), True),
                 ("b20 rotation no profiles", base, False),
                 ("b20 rotation global", merge(base, glob), False),
                 ("b20 no rotation global", merge(norot, glob), False)]
