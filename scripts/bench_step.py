@@ -268,8 +268,8 @@ def threads(repeats: int, settle: int, develop: int, factors=(1, 50, 100, 500), 
     import numba
     cell = developed_state(settle, develop)
     print(f"\n{'grains':>9s} {'threads':>7s} {'ms/step':>8s} {'ns/grain-step':>13s} "
-          f"{'speedup':>7s}   (wall time; {numba.config.NUMBA_NUM_THREADS} cores, "
-          f"threading layer {numba.config.THREADING_LAYER})")
+          f"{'speedup':>7s} {'best-of speedup':>15s}   (wall time; "
+          f"{numba.config.NUMBA_NUM_THREADS} cores)")
     for k in factors:
         steps = max(20, 40000 // k)
         engines = {t: tiled_engine(cell, k, 1000, threads=t) for t in (1, n)}
@@ -279,13 +279,17 @@ def threads(repeats: int, settle: int, develop: int, factors=(1, 50, 100, 500), 
         for _ in range(repeats):
             for t, e in engines.items():
                 times[t].append(_wall(lambda: e.advance(steps), 1) / steps)
-        base = statistics.median(times[1])
+        # median, and the fastest repeat of each: a 2-thread step waits for its slower
+        # thread, so a busy moment on either core costs it more than the 1-thread step
+        base, best = statistics.median(times[1]), min(times[1])
         for t in engines:
             tt = statistics.median(times[t])
             print(f"{engines[t].state.n_mobile:9d} {t:7d} {tt * 1e3:8.3f} "
-                  f"{tt / engines[t].state.n_mobile * 1e9:13.1f} {base / tt:7.2f}")
+                  f"{tt / engines[t].state.n_mobile * 1e9:13.1f} {base / tt:7.2f} "
+                  f"{best / min(times[t]):15.2f}")
         sys.stdout.flush()
         del engines
+    print(f"(Numba threading layer: {numba.threading_layer()})")
 
 
 if __name__ == "__main__":
