@@ -19,8 +19,10 @@ import signal
 import subprocess
 import sys
 
+import dask
 import numpy as np
 import xarray as xr
+from dask.base import is_dask_collection
 
 from datasets import schema
 from datasets._files import open_dataset
@@ -225,13 +227,29 @@ def _show(value) -> str:
     return "missing" if value is None else repr(np.asarray(value).tolist())
 
 
-def _values(ds: xr.Dataset, name: str) -> np.ndarray | None:
-    return np.asarray(ds[name].values) if name in ds.variables else None
+# The variables whose values (not only their metadata) are checked; all small.
+_VALUE_CHECKED = (schema.TIME, "step", "species", "event_kind", "diameter", "mass",
+                  "layer_bounds", schema.LAYER)
+
+
+def _read_checked_values(ds: xr.Dataset) -> dict[str, np.ndarray]:
+    """The `_VALUE_CHECKED` variables present in `ds`, read in one pass.
+
+    One synchronous dask compute for all of them instead of one threaded compute each:
+    on a dask-backed file the per-compute overhead (~7 ms here) dominated opening many
+    small runs (eight computes a file, 100 files: 6 s of the 16 s it took)."""
+    names = [n for n in _VALUE_CHECKED if n in ds.variables]
+    arrays = [ds.variables[n].data for n in names]
+    if any(is_dask_collection(a) for a in arrays):
+        arrays = dask.compute(*arrays, scheduler="synchronous")
+    return {n: np.asarray(a) for n, a in zip(names, arrays)}
 
 
 def _value_problems(ds: xr.Dataset) -> list[str]:
     out = []
-    time = _values(ds, schema.TIME)
+    values = _read_checked_values(ds)
+    _values = values.get
+    time = _values(schema.TIME)
     if time is not None and time.dtype.kind == "f" and time.size:
         if not np.all(np.isfinite(time)):
             out.append(f"time has {int(np.sum(~np.isfinite(time)))} missing or non-finite "
@@ -240,23 +258,23 @@ def _value_problems(ds: xr.Dataset) -> list[str]:
             i = int(np.argmax(np.diff(time) <= 0))
             out.append(f"time is not strictly increasing (record {i + 1}: {time[i + 1]!r} "
                        f"after {time[i]!r})")
-    step = _values(ds, "step")
+    step = _values("step")
     if step is not None and step.dtype.kind in "iu" and np.any(np.diff(step) < 0):
         out.append("step decreases")
     for name, allowed in (("species", (schema.SMALL, schema.LARGE)),
                           ("event_kind", tuple(schema.EVENT_KINDS.values()))):
-        vals = _values(ds, name)
+        vals = _values(name)
         if vals is not None:
             bad = np.setdiff1d(vals[~_isnan(vals)], allowed)
             if bad.size or np.any(_isnan(vals)):
                 shown = bad.tolist() + (["NaN"] if np.any(_isnan(vals)) else [])
                 out.append(f"{name} holds {shown}, allowed {list(allowed)}")
     for name in ("diameter", "mass"):
-        vals = _values(ds, name)
+        vals = _values(name)
         if vals is not None and vals.dtype.kind == "f" and not np.all(vals > 0):
             out.append(f"{name} has missing or non-positive values (write_static not "
                        f"called?)")
-    out += _layer_problems(ds)
+    out += _layer_problems(values)
     return out
 
 
@@ -264,9 +282,9 @@ def _isnan(a: np.ndarray) -> np.ndarray:
     return np.isnan(a) if a.dtype.kind == "f" else np.zeros(a.shape, bool)
 
 
-def _layer_problems(ds: xr.Dataset) -> list[str]:
-    bounds = _values(ds, "layer_bounds")
-    layer = _values(ds, schema.LAYER)
+def _layer_problems(values: dict[str, np.ndarray]) -> list[str]:
+    bounds = values.get("layer_bounds")
+    layer = values.get(schema.LAYER)
     if bounds is None or layer is None or bounds.ndim != 2 or bounds.shape[1] != 2:
         return []
     if bounds.shape[0] != layer.shape[0] or bounds.dtype.kind != "f" or not bounds.size:

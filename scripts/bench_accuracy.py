@@ -27,10 +27,11 @@ Three accuracy references, one cost axis.
 
 Integrator axis. The kick-drift-kick leapfrog and velocity Verlet are the same map (the
 positions and the full-step velocities coincide operation for operation), so what can
-differ is which velocity the damping forces see at x(t + dt): "half_step" v(t + dt/2) (the
-paper's two-part leapfrog, first order in damped contacts) or "predicted" v(t + dt/2) +
-dt/2 a(t) (the default, second order). The skin only changes the cost (the pair list is
-exact either way), which the table shows.
+differ is which velocity the damping forces see at x(t + dt): "half_step" v(t + dt/2) as
+it is (the default, as in the paper's two-part leapfrog; first order in damped contacts,
+stable to gamma dt / m < 2) or "predicted" v(t + dt/2) + dt/2 a(t) (second order in
+isolated collisions, but biased in the dense flow at dt = 1e-3 and unstable sooner). The
+skin only changes the cost (the pair list is exact either way), which the table shows.
 
 Cost: CPU seconds of the thread per unit of simulated time for the base scene at that
 (dt, variant, skin), median over the seeds; the two-disk and energy rows are plotted
@@ -439,10 +440,11 @@ def draw(rows, quantities, path, n_seeds, t_flow):
             ax.plot(*zip(*fr), "k--", lw=0.8)
         ax.set_xscale("log")
         ax.set_yscale("log")
+        ax.tick_params(axis="x", which="minor", labelsize=6, labelrotation=45)  # no overlap
         ax.set_title(q, fontsize=10)
         ax.set_xlabel("CPU s per unit simulated time (base scene)")
-    axes.flat[0].scatter([], [], marker="o", color="tab:blue", label="predicted (default)")
-    axes.flat[0].scatter([], [], marker="s", color="tab:red", label="half_step (paper)")
+    axes.flat[0].scatter([], [], marker="o", color="tab:blue", label="predicted")
+    axes.flat[0].scatter([], [], marker="s", color="tab:red", label="half_step (default, as the paper)")
     axes.flat[0].scatter([], [], marker="^", color="tab:green", label="predicted, other skin")
     axes.flat[0].legend(fontsize=7)
     fig.suptitle(f"Error against cost; labels = dt; bars = 2 standard errors over {n_seeds} "

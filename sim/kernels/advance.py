@@ -31,7 +31,7 @@ from sim.kernels.status import (DEEP_OVERLAP, DIAG_GRAIN, DIAG_PAIRS_NEEDED, DIA
 
 
 @kernel
-def _deep_overlap(diag, pair_i, pair_j, k, step, n_pairs_io, n_pairs):
+def deep_overlap(diag, pair_i, pair_j, k, step, n_pairs_io, n_pairs):
     """Record a pair overlapping beyond the bound (the step's forces are computed, its
     closing kick is not applied) and return the status."""
     diag[DIAG_STATUS] = DEEP_OVERLAP
@@ -40,6 +40,43 @@ def _deep_overlap(diag, pair_i, pair_j, k, step, n_pairs_io, n_pairs):
     diag[DIAG_STEP] = step
     n_pairs_io[0] = n_pairs
     return DEEP_OVERLAP
+
+
+@kernel
+def finish_rebuild(n_pairs, pair_i, x, y, image_x, x_ref, y_ref, n_mobile, period, disp_range,
+                   diag, step, n_pairs_io):
+    """After a pair-list build: count it, and either record a buffer overflow (return
+    True; the caller grows the buffers and resumes) or take the new reference positions."""
+    diag[DIAG_REBUILDS] += 1
+    if n_pairs > pair_i.size:
+        diag[DIAG_STATUS] = PAIR_OVERFLOW
+        diag[DIAG_PAIRS_NEEDED] = n_pairs
+        diag[DIAG_STEP] = step
+        n_pairs_io[0] = 0
+        return True
+    store_reference(x, y, image_x, x_ref, y_ref, n_mobile, period)
+    disp_range[0] = 0.0
+    disp_range[1] = 0.0
+    return False
+
+
+@kernel
+def zero_base_forces(fx, fy, torque, n_mobile, rotating):
+    """The base disks' force sums (the mobile ones were zeroed by the kick)."""
+    for b in range(n_mobile, fx.size):
+        fx[b] = 0.0
+        fy[b] = 0.0
+        if rotating:
+            torque[b] = 0.0
+
+
+@kernel
+def stopped(diag, status, step, n_pairs_io, n_pairs):
+    """Record a drift that found a grain outside the physical range; return the status."""
+    diag[DIAG_STATUS] = status
+    diag[DIAG_STEP] = step
+    n_pairs_io[0] = n_pairs
+    return status
 
 
 @kernel
@@ -65,32 +102,21 @@ def advance_frictionless(
         st = drift(x, y, vx, vy, image_x, x_ref, y_ref, radius, n_mobile, period, dt, top,
                    use_top, use_base, max_step_fraction, has_fixed, disp_range, diag,
                    predict, vdy, band_range, inv_band_h)
-        if st != OK:
-            diag[DIAG_STATUS] = st
-            diag[DIAG_STEP] = step0
-            return st, 0
+        if st != OK:  # n_pairs_io keeps its value
+            return stopped(diag, st, step0, n_pairs_io, n_pairs), 0
     for s in range(n_steps):
         if resume and s == 0 or disp_range[0] ** 2 + disp_range[1] ** 2 > limit2:
             n_pairs = build_pairs(x, y, image_x, radius, n_mobile, period, skin, small_radius, max_radius,
                                   cell_of, cell_start, cell_fill, cell_items, pair_i, pair_j,
                                   pair_shift, pair_rc2, pair_sig2, pair_frac)
-            diag[DIAG_REBUILDS] += 1
-            if n_pairs > pair_i.size:
-                diag[DIAG_STATUS] = PAIR_OVERFLOW
-                diag[DIAG_PAIRS_NEEDED] = n_pairs
-                diag[DIAG_STEP] = step0 + s
-                n_pairs_io[0] = 0
+            if finish_rebuild(n_pairs, pair_i, x, y, image_x, x_ref, y_ref, n_mobile, period,
+                              disp_range, diag, step0 + s, n_pairs_io):
                 return PAIR_OVERFLOW, s
-            store_reference(x, y, image_x, x_ref, y_ref, n_mobile, period)
-            disp_range[0] = 0.0
-            disp_range[1] = 0.0
-        for b in range(n_mobile, x.size):  # base disks; the mobile f was zeroed by the kick
-            fx[b] = 0.0
-            fy[b] = 0.0
+        zero_base_forces(fx, fy, fx, n_mobile, False)
         deep = frictionless_forces(x, y, vdx, vdy, pair_i, pair_j, 0, n_pairs, pair_shift,
                                    pair_rc2, pair_sig2, gamma_n, deep2, fx, fy)
         if deep >= 0:
-            return _deep_overlap(diag, pair_i, pair_j, deep, step0 + s, n_pairs_io, n_pairs), s
+            return deep_overlap(diag, pair_i, pair_j, deep, step0 + s, n_pairs_io, n_pairs), s
         accumulate = n_layers > 0 and (step0 + s + 1) % profile_stride == 0
         more = s + 1 < n_steps
         kick_frictionless(vx, vy, fx, fy, inv_mass, 0, n_mobile, gx, gy, half_dt, True, more,
@@ -104,10 +130,7 @@ def advance_frictionless(
                    use_top, use_base, max_step_fraction, has_fixed, disp_range, diag,
                    predict, vdy, band_range, inv_band_h)
         if st != OK:
-            diag[DIAG_STATUS] = st
-            diag[DIAG_STEP] = step0 + s + 1
-            n_pairs_io[0] = n_pairs
-            return st, s + 1
+            return stopped(diag, st, step0 + s + 1, n_pairs_io, n_pairs), s + 1
     n_pairs_io[0] = n_pairs
     diag[DIAG_STATUS] = OK
     return OK, n_steps
@@ -137,34 +160,22 @@ def advance_frictional(
         st = drift(x, y, vx, vy, image_x, x_ref, y_ref, radius, n_mobile, period, dt, top,
                    use_top, use_base, max_step_fraction, has_fixed, disp_range, diag,
                    predict, vdy, band_range, inv_band_h)
-        if st != OK:
-            diag[DIAG_STATUS] = st
-            diag[DIAG_STEP] = step0
-            return st, 0
+        if st != OK:  # n_pairs_io keeps its value
+            return stopped(diag, st, step0, n_pairs_io, n_pairs), 0
     for s in range(n_steps):
         if resume and s == 0 or disp_range[0] ** 2 + disp_range[1] ** 2 > limit2:
             n_pairs = build_pairs(x, y, image_x, radius, n_mobile, period, skin, small_radius, max_radius,
                                   cell_of, cell_start, cell_fill, cell_items, pair_i, pair_j,
                                   pair_shift, pair_rc2, pair_sig2, pair_frac)
-            diag[DIAG_REBUILDS] += 1
-            if n_pairs > pair_i.size:
-                diag[DIAG_STATUS] = PAIR_OVERFLOW
-                diag[DIAG_PAIRS_NEEDED] = n_pairs
-                diag[DIAG_STEP] = step0 + s
-                n_pairs_io[0] = 0
+            if finish_rebuild(n_pairs, pair_i, x, y, image_x, x_ref, y_ref, n_mobile, period,
+                              disp_range, diag, step0 + s, n_pairs_io):
                 return PAIR_OVERFLOW, s
-            store_reference(x, y, image_x, x_ref, y_ref, n_mobile, period)
-            disp_range[0] = 0.0
-            disp_range[1] = 0.0
-        for b in range(n_mobile, x.size):  # base disks; the mobile f was zeroed by the kick
-            fx[b] = 0.0
-            fy[b] = 0.0
-            torque[b] = 0.0
+        zero_base_forces(fx, fy, torque, n_mobile, True)
         deep = frictional_forces(x, y, vdx, vdy, wd, pair_i, pair_j, 0, n_pairs, pair_shift,
                                  pair_rc2, pair_sig2, pair_frac, gamma_n, gamma_s, mu, deep2,
                                  fx, fy, torque)
         if deep >= 0:
-            return _deep_overlap(diag, pair_i, pair_j, deep, step0 + s, n_pairs_io, n_pairs), s
+            return deep_overlap(diag, pair_i, pair_j, deep, step0 + s, n_pairs_io, n_pairs), s
         accumulate = n_layers > 0 and (step0 + s + 1) % profile_stride == 0
         more = s + 1 < n_steps
         kick_frictional(vx, vy, omega, fx, fy, torque, inv_mass, inv_inertia, 0, n_mobile, gx,
@@ -179,10 +190,7 @@ def advance_frictional(
                    use_top, use_base, max_step_fraction, has_fixed, disp_range, diag,
                    predict, vdy, band_range, inv_band_h)
         if st != OK:
-            diag[DIAG_STATUS] = st
-            diag[DIAG_STEP] = step0 + s + 1
-            n_pairs_io[0] = n_pairs
-            return st, s + 1
+            return stopped(diag, st, step0 + s + 1, n_pairs_io, n_pairs), s + 1
     n_pairs_io[0] = n_pairs
     diag[DIAG_STATUS] = OK
     return OK, n_steps

@@ -26,9 +26,9 @@ from sim.kernels._jit import kernel, parallel_kernel
 from sim.kernels.forces import frictional_forces, frictionless_forces
 from sim.kernels.integrate import (N_LAYER_SUMS, drift_block, kick_frictional, kick_frictionless,
                                    rebuild_range, reset_bands)
-from sim.kernels.neighbors import search_columns, sort_into_cells, store_reference
-from sim.kernels.status import (DEEP_OVERLAP, DIAG_GRAIN, DIAG_PAIRS_NEEDED, DIAG_PARTNER,
-                                DIAG_REBUILDS, DIAG_STATUS, DIAG_STEP, OK, PAIR_OVERFLOW)
+from sim.kernels.advance import deep_overlap, finish_rebuild, stopped, zero_base_forces
+from sim.kernels.neighbors import search_columns, sort_into_cells
+from sim.kernels.status import DIAG_GRAIN, DIAG_STATUS, OK, PAIR_OVERFLOW
 
 # Grains per sub-block: kick and drift one sub-block after the other, so that the drift
 # finds the grains in cache (the two stay separate loops: the drift's rare branches slow
@@ -191,41 +191,23 @@ def advance_parallel(
                          True, x, image_x, x_ref, y_ref, radius, period, dt, top, use_top,
                          use_base, max_step_fraction, has_fixed, disp_range, diag, block_status,
                          band_parts, band_range, inv_band_h)
-        if st != OK:
-            diag[DIAG_STATUS] = st
-            diag[DIAG_STEP] = step0
-            return st, 0
+        if st != OK:  # n_pairs_io keeps its value
+            return stopped(diag, st, step0, n_pairs_io, n_pairs), 0
     for s in range(n_steps):
         if resume and s == 0 or disp_range[0] ** 2 + disp_range[1] ** 2 > limit2:
             n_pairs = build_pairs_parallel(x, y, image_x, radius, n_mobile, period, skin,
                                            small_radius, max_radius, cell_of, cell_start,
                                            cell_fill, cell_items, pair_i, pair_j, pair_shift,
                                            pair_rc2, pair_sig2, pair_frac, slab_start)
-            diag[DIAG_REBUILDS] += 1
-            if n_pairs > pair_i.size:
-                diag[DIAG_STATUS] = PAIR_OVERFLOW
-                diag[DIAG_PAIRS_NEEDED] = n_pairs
-                diag[DIAG_STEP] = step0 + s
-                n_pairs_io[0] = 0
+            if finish_rebuild(n_pairs, pair_i, x, y, image_x, x_ref, y_ref, n_mobile, period,
+                              disp_range, diag, step0 + s, n_pairs_io):
                 return PAIR_OVERFLOW, s
-            store_reference(x, y, image_x, x_ref, y_ref, n_mobile, period)
-            disp_range[0] = 0.0
-            disp_range[1] = 0.0
-        for b in range(n_mobile, x.size):  # base disks; the mobile f was zeroed by the kick
-            fx[b] = 0.0
-            fy[b] = 0.0
-            if rotating:
-                torque[b] = 0.0
+        zero_base_forces(fx, fy, torque, n_mobile, rotating)
         deep = _forces(x, y, vdx, vdy, wd, pair_i, pair_j, slab_start, pair_shift, pair_rc2,
                        pair_sig2, pair_frac, gamma_n, gamma_s, mu, deep2, fx, fy, torque,
                        rotating, deep_out)
         if deep >= 0:
-            diag[DIAG_STATUS] = DEEP_OVERLAP
-            diag[DIAG_GRAIN] = pair_i[deep]
-            diag[DIAG_PARTNER] = pair_j[deep]
-            diag[DIAG_STEP] = step0 + s
-            n_pairs_io[0] = n_pairs
-            return DEEP_OVERLAP, s
+            return deep_overlap(diag, pair_i, pair_j, deep, step0 + s, n_pairs_io, n_pairs), s
         accumulate = n_layers > 0 and (step0 + s + 1) % profile_stride == 0
         more = s + 1 < n_steps
         st = _kick_drift(vx, vy, omega, fx, fy, torque, inv_mass, inv_inertia, n_mobile, gx, gy,
@@ -239,10 +221,7 @@ def advance_parallel(
         if not more:
             break
         if st != OK:
-            diag[DIAG_STATUS] = st
-            diag[DIAG_STEP] = step0 + s + 1
-            n_pairs_io[0] = n_pairs
-            return st, s + 1
+            return stopped(diag, st, step0 + s + 1, n_pairs_io, n_pairs), s + 1
     n_pairs_io[0] = n_pairs
     diag[DIAG_STATUS] = OK
     return OK, n_steps

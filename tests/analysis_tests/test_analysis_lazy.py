@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import ast
 import pathlib
-import time
 
 import dask.array as da
 import pytest
@@ -48,18 +47,23 @@ def test_results_are_dask_backed_before_compute(opened, beta_runs):
         "mean_height_large", "mean_downstream_distance"}
 
 
-def test_opening_100_small_runs_is_fast(opened, tmp_path):
+def test_opening_100_small_runs_builds_a_small_graph(opened, tmp_path):
+    # The cost of opening many runs is measured in scripts/bench_analysis_memory.py, not
+    # timed here; what is tested is the structure behind it: a graph whose size per run is
+    # a small constant (one chunk per variable and file; DATA.md: netCDF's own chunks as
+    # dask chunks made 50 files 30,700 tasks), reading only the layer variables.
     runs = synthetic.ensemble(100, n_small=10, n_large=1, n_time=6, n_layer=8, surface=6.0,
                               grain_fields=("x", "y"))
     synthetic.write_runs(tmp_path, runs)
-    # CPU time of this process, not wall time: on a shared machine waiting for a core is
-    # not the reader's cost (the target is well under 1 s per 10 files)
-    t0 = time.process_time()
     ds = opened.runs(str(tmp_path / "*.nc"))
     prof = profiles.velocity_profile(ds)
-    elapsed = time.process_time() - t0
     assert ds.sizes["run"] == 100 and _is_lazy(prof)
-    assert elapsed < 10.0, f"opening 100 runs took {elapsed:.1f} s (> 1 s per 10 files)"
+    n_tasks = len(prof["avg"].data.__dask_graph__())
+    assert n_tasks <= 50 * 100, f"{n_tasks} tasks for 100 runs (> 50 a run)"
+    # Each layer variable is one chunk per run.
+    assert ds["vx_layer"].data.numblocks[0] == 100
+    assert all(n == 1 for n in ds["vx_layer"].data.numblocks[1:])
+    assert _source_variables(prof["avg"].data) == {"vx_layer", "count_layer", "profile_steps"}
 
 
 def _imports(path: pathlib.Path) -> set[str]:
