@@ -248,8 +248,7 @@ def _read_checked_values(ds: xr.Dataset) -> dict[str, np.ndarray]:
 def _value_problems(ds: xr.Dataset) -> list[str]:
     out = []
     values = _read_checked_values(ds)
-    _values = values.get
-    time = _values(schema.TIME)
+    time = values.get(schema.TIME)
     if time is not None and time.dtype.kind == "f" and time.size:
         if not np.all(np.isfinite(time)):
             out.append(f"time has {int(np.sum(~np.isfinite(time)))} missing or non-finite "
@@ -258,19 +257,19 @@ def _value_problems(ds: xr.Dataset) -> list[str]:
             i = int(np.argmax(np.diff(time) <= 0))
             out.append(f"time is not strictly increasing (record {i + 1}: {time[i + 1]!r} "
                        f"after {time[i]!r})")
-    step = _values("step")
+    step = values.get("step")
     if step is not None and step.dtype.kind in "iu" and np.any(np.diff(step) < 0):
         out.append("step decreases")
     for name, allowed in (("species", (schema.SMALL, schema.LARGE)),
                           ("event_kind", tuple(schema.EVENT_KINDS.values()))):
-        vals = _values(name)
+        vals = values.get(name)
         if vals is not None:
             bad = np.setdiff1d(vals[~_isnan(vals)], allowed)
             if bad.size or np.any(_isnan(vals)):
                 shown = bad.tolist() + (["NaN"] if np.any(_isnan(vals)) else [])
                 out.append(f"{name} holds {shown}, allowed {list(allowed)}")
     for name in ("diameter", "mass"):
-        vals = _values(name)
+        vals = values.get(name)
         if vals is not None and vals.dtype.kind == "f" and not np.all(vals > 0):
             out.append(f"{name} has missing or non-positive values (write_static not "
                        f"called?)")

@@ -112,7 +112,7 @@ def advance_frictionless(
             if finish_rebuild(n_pairs, pair_i, x, y, image_x, x_ref, y_ref, n_mobile, period,
                               disp_range, diag, step0 + s, n_pairs_io):
                 return PAIR_OVERFLOW, s
-        zero_base_forces(fx, fy, fx, n_mobile, False)
+        zero_base_forces(fx, fy, fx, n_mobile, False)  # no torque: fx stands in, unwritten
         deep = frictionless_forces(x, y, vdx, vdy, pair_i, pair_j, 0, n_pairs, pair_shift,
                                    pair_rc2, pair_sig2, gamma_n, deep2, fx, fy)
         if deep >= 0:

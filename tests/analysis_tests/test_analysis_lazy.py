@@ -51,8 +51,10 @@ def test_opening_100_small_runs_builds_a_small_graph(opened, tmp_path):
     # The cost of opening many runs is measured in scripts/bench_analysis_memory.py, not
     # timed here; what is tested is the structure behind it: a graph whose size per run is
     # a small constant (one chunk per variable and file; DATA.md: netCDF's own chunks as
-    # dask chunks made 50 files 30,700 tasks), reading only the layer variables.
-    runs = synthetic.ensemble(100, n_small=10, n_large=1, n_time=6, n_layer=8, surface=6.0,
+    # dask chunks made 50 files 30,700 tasks), reading only the layer variables. 40 records
+    # span three of the writer's on-disk chunks (16 records), so a reader that took those
+    # as dask chunks would fail both bounds (8,674 tasks, 3 blocks a run).
+    runs = synthetic.ensemble(100, n_small=10, n_large=1, n_time=40, n_layer=8, surface=6.0,
                               grain_fields=("x", "y"))
     synthetic.write_runs(tmp_path, runs)
     ds = opened.runs(str(tmp_path / "*.nc"))
