@@ -141,7 +141,7 @@ def total_energy(eng: Engine) -> tuple[float, float]:
     dy = s.y[i] - s.y[j]
     r2 = dx * dx + dy * dy
     on = r2 < eng._pair_rc2[:n]
-    sr6 = (eng._pair_sig2[:n][on] / r2[on]) ** 3
+    sr6 = (eng._pair_law[0, :n][on] / r2[on]) ** 3  # sigma_ij**2 (contact_lj)
     lj = float((4.0 * (sr6 * sr6 - sr6) + 1.0).sum())
     return ke + pg + lj, ke
 

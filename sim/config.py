@@ -414,8 +414,9 @@ def stability_dt_limit(scene: Scene) -> tuple[float, str]:
     """Largest dt the explicit integrator is expected to handle, and what sets it.
 
     Estimates for the lightest pair of the scene (two of the smallest grains; a lone grain
-    against a fixed base disk has reduced mass m): the LJ contact oscillation, stiffness
-    k = 72 / r_c**2 at contact, needs dt * sqrt(k / m_red) < 0.5 (a quarter of the leapfrog
+    against a fixed base disk has reduced mass m): the contact oscillation, with the contact
+    law's stiffness k at contact (LJ: 72 / r_c**2; `sim.kernels.contact_lj`), needs
+    dt * sqrt(k / m_red) < 0.5 (a quarter of the leapfrog
     limit: the LJ wall stiffens under compression); a damping rate c = gamma / m_red (times
     3 for the transverse force, which also spins both disks) needs dt * c below the limit of
     the damping-velocity variant: 2 for "half_step", 1 for "predicted" (its extrapolated
@@ -434,7 +435,9 @@ def stability_dt_limit(scene: Scene) -> tuple[float, str]:
     m_min = d_min ** 2
     inv_m_red = (2.0 if n >= 2 or not scene.chute.base else 1.0) / m_min
     partner = d_min if n >= 2 or not scene.chute.base else scene.chute.base_diameter
-    k = 72.0 / ((d_min + partner) / 2) ** 2
+    from sim.kernels.contact import contact_stiffness  # the law's own (and Numba) on demand
+
+    k = contact_stiffness(getattr(scene.contact, "law", "lj"), d_min, partner)
     limits = [(0.5 / math.sqrt(k * inv_m_red), f"the contact stiffness of the smallest grain (d = {d_min:g})")]
     damp = 2.0 if scene.protocol.damping_velocity == "half_step" else 1.0
     variant = f'protocol.damping_velocity = "{scene.protocol.damping_velocity}"'

@@ -14,14 +14,15 @@ import numpy as np
 
 from sim.build import base_positions, initial_grains
 from sim.config import Scene, stability_dt_limit
+from sim.kernels import contact
 from sim.kernels import status as st
-from sim.kernels.advance import advance_frictional, advance_frictionless
+from sim.kernels.advance import advance, contact_forces
 from sim.kernels.integrate import (LAYER_AREA, LAYER_COUNT, LAYER_LARGE, LAYER_OMEGA, LAYER_VX,
-                                   N_LAYER_SUMS)
-from sim.kernels.forces import contact_forces_frictional, contact_forces_frictionless
+                                   N_LAYER_SUMS, n_grain_blocks)
+from sim.kernels.layout import BLOCK, Cells, Grains, Pairs, Params, Serial, Split, Work
 from sim.kernels.neighbors import build_pairs, cell_width
 from sim.kernels.observe import max_overlap, surface_height
-from sim.kernels.parallel import advance_parallel, build_pairs_parallel
+from sim.kernels.parallel import build_pairs_parallel
 from sim.state import State, allocate_state
 
 # A grain may move at most this fraction of its radius in one step; beyond it the contact
@@ -38,6 +39,9 @@ MAX_OVERLAP = 0.5
 INDEX = np.uint32
 # Columns for the free-surface height (see datasets.schema: surface_height).
 SURFACE_COLUMN_WIDTH = 2.0
+# Threads beyond this share nothing more out (a grain's slab marks are bits of a uint64).
+MAX_THREADS = 64
+_EMPTY = np.zeros(0)  # the angular arrays of a scene without rotation (never touched)
 
 
 class UnstableRunError(RuntimeError):
@@ -78,6 +82,9 @@ class Engine:
         self._cell_items = np.zeros(n, INDEX)
         self._cell_start = np.zeros(rows * n_cols + 1, np.int64)
         self._cell_fill = np.zeros(rows * n_cols + 1, np.int64)
+        self.law_name = getattr(scene.contact, "law", "lj")
+        self._n_out = contact.variant(self._law()).n_out
+        self._defer_pair = np.zeros(0, INDEX)
         self._grow_pairs(4 * n)
         self._n_pairs = np.zeros(1, np.int64)
         self._x_ref = np.zeros(self.state.n_mobile)
@@ -90,6 +97,9 @@ class Engine:
         self._inv_band_h = 1.0 / band_h if local else 0.0
         n_bands = int(math.ceil(ch.height / band_h)) + 1 if local else 1
         self._band_range = np.zeros((n_bands, 4))
+        n_blocks = n_grain_blocks(self.state.n_mobile)  # sim.kernels.integrate
+        self._band_parts = np.zeros((n_blocks, n_bands, 4))
+        self._block_status = np.zeros((n_blocks, 2), np.int64)
         self._grain_area = np.pi * self.state.radius ** 2  # for the area-fraction profile
         # velocities the damping forces see (sim.kernels.integrate); 0 for base disks
         self._predict = scene.protocol.damping_velocity == "predicted"
@@ -99,15 +109,10 @@ class Engine:
             self._wd = self.state.omega.copy() if self.rotating else None
         else:  # half_step damps with v itself: the same arrays, no copy to keep up to date
             self._vdx, self._vdy, self._wd = self.state.vx, self.state.vy, self.state.omega
-        # layer profile accumulators
+        # layer profile accumulators: one row of sums a layer (sim.kernels.integrate.LAYER_*)
+        # for each block of grains, summed over the blocks when taken
         self.n_layers = max(int(math.ceil(ch.height / scene.output.layer_width)), 1)
-        # one row of sums a layer (sim.kernels.integrate.LAYER_*); the named columns are views
-        self._layer_sums = np.zeros((self.n_layers, N_LAYER_SUMS))
-        self._sum_vx = self._layer_sums[:, LAYER_VX]
-        self._sum_omega = self._layer_sums[:, LAYER_OMEGA] if self.rotating else None
-        self._count = self._layer_sums[:, LAYER_COUNT]
-        self._count_large = self._layer_sums[:, LAYER_LARGE]
-        self._area = self._layer_sums[:, LAYER_AREA]
+        self._layer_sums = np.zeros((n_blocks, self.n_layers, N_LAYER_SUMS))
         self._profile_steps = np.zeros(1, np.int64)
         self.accumulate_profiles = True
         self._setup_parallel(scene.parallel.threads)
@@ -125,27 +130,25 @@ class Engine:
             self._raise_unstable(st.DEEP_OVERLAP)
 
     def _setup_parallel(self, threads: int) -> None:
-        """More than one thread: the work arrays of sim.kernels.parallel, with n_slabs the
-        largest multiple of 3 up to 3 x threads whose slabs are as wide as the pair stencil
-        reaches (else the serial kernels)."""
-        ch, skin = self.scene.chute, self.scene.neighbor.skin
-        cell_w = cell_width(ch.length, skin, self.small_radius)
-        n_cols = int(round(ch.length / cell_w))
-        reach = (int(math.ceil((2 * self.max_radius + skin) / cell_w))
-                 if self.max_radius > self.small_radius else 1)
-        k = threads if threads > 1 else 0
-        while k and n_cols // (3 * k) < max(reach, 1):
-            k -= 1
+        """The division of work among threads (sim.kernels.parallel; the result does not
+        depend on it): cell-column slabs for the pair search and the forces, the grain
+        blocks for the kicks and the drift. One thread: the serial passes."""
+        t = max(min(int(threads), MAX_THREADS), 1)
         self.n_threads = threads
-        self.parallel = k > 0
-        if not self.parallel:
-            return
-        self._slab_start = np.zeros(3 * k + 1, np.int64)
-        self._deep_out = np.zeros(3 * k, np.int64)
-        self._block_status = np.zeros((threads, 2), np.int64)  # one block of grains a thread
-        self._band_parts = np.zeros((threads,) + self._band_range.shape)
-        self._layer_parts = np.zeros((threads, self.n_layers, N_LAYER_SUMS))
-        numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
+        self.parallel = t > 1
+        ch = self.scene.chute
+        n_cols = int(round(ch.length / cell_width(ch.length, self.scene.neighbor.skin,
+                                                  self.small_radius)))
+        self._slab_col = np.zeros(t + 1, np.int64)
+        self._slab_pair = np.zeros(t + 1, np.int64)
+        self._col_pair = np.zeros(n_cols + 1, np.int64)
+        self._defer_base = np.zeros(t + 1, np.int64)
+        self._grain_mask = np.zeros(self.state.n if self.parallel else 0, np.uint64)
+        self._bufs = np.zeros((t, self._n_out * BLOCK))
+        self._deep_out = np.zeros(t, np.int64)
+        if self.parallel:
+            self._grow_defer(self.state.n)
+            numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
 
     def _small_class_radius(self) -> float:
         """Radius bound of the neighbour list's small class (see build_pairs): the small
@@ -185,18 +188,22 @@ class Engine:
 
     # --- stepping -----------------------------------------------------------------------
     def _rebuild(self) -> None:
-        s = self.state
+        law, g, pairs, cells, split, p = (self._law(), self._grains(), self._pairs(),
+                                          self._cells(), self._split(), self._params())
         while True:
-            args = (s.x, s.y, s.image_x, s.radius, s.n_mobile, self.scene.chute.length,
-                    self.scene.neighbor.skin, self.small_radius, self.max_radius, self._cell_of,
-                    self._cell_start, self._cell_fill, self._cell_items, *self._pair_arrays)
-            # the parallel kernels need the pair list in slabs, which their build records
-            n = (build_pairs_parallel(*args, self._slab_start) if self.parallel
-                 else build_pairs(*args))
-            if n <= self._pair_i.size:
+            # the threaded passes need the list in slabs, which their build records
+            n = (build_pairs_parallel(law, g, pairs, cells, split, p) if self.parallel
+                 else build_pairs(law, g, pairs, cells, p, split.col_pair))
+            defer = int(self._defer_base[-1])
+            if n <= self._pair_i.size and defer <= self._defer_pair.size:
                 break
-            self._grow_pairs(n)
+            if n > self._pair_i.size:
+                self._grow_pairs(n)
+            if defer > self._defer_pair.size:
+                self._grow_defer(defer)
+            pairs, split = self._pairs(), self._split()
         self._n_pairs[0] = n
+        s = self.state
         m = s.n_mobile
         self._x_ref[:] = s.x[:m] + s.image_x[:m] * self.scene.chute.length
         self._y_ref[:] = s.y[:m]
@@ -247,25 +254,64 @@ class Engine:
         cap = int(needed * 1.5) + 64
         self._pair_i = np.zeros(cap, INDEX)
         self._pair_j = np.zeros(cap, INDEX)
-        # per-pair constants of the force loop (see sim.kernels.forces)
-        self._pair_shift, self._pair_rc2, self._pair_sig2, self._pair_frac = (
-            np.zeros(cap) for _ in range(4))
+        # per-pair constants of the force loop (sim.kernels.forces): the geometry's, then
+        # the contact law's own (one row each)
+        self._pair_shift, self._pair_rc2, self._pair_frac = (np.zeros(cap) for _ in range(3))
+        self._pair_law = np.zeros((contact.n_constants(self.law_name), cap))
+        self._pair_flags = np.zeros(cap, np.uint8)  # slabs' shared grains (threads)
+        self._block_flags = np.zeros(cap // BLOCK + MAX_THREADS + 2, np.uint8)
+
+    def _grow_defer(self, needed: int) -> None:
+        cap = int(needed * 1.5) + 64
+        self._defer_pair = np.zeros(cap, INDEX)
+        self._defer = np.zeros(self._n_out * cap)
+
+    # --- the kernels' structures (sim.kernels.layout), built from the arrays above -------
+    def _law(self):
+        return contact.parameters(self.law_name, self.scene.contact, self.rotating)
+
+    def _grains(self) -> Grains:
+        s, rot = self.state, self.rotating
+        return Grains(s.x, s.y, s.vx, s.vy, s.omega if rot else _EMPTY, s.fx, s.fy,
+                      s.torque if rot else _EMPTY, self._vdx, self._vdy,
+                      self._wd if rot else _EMPTY, s.image_x, self._x_ref, self._y_ref,
+                      s.radius, s.inv_mass, s.inv_inertia if rot else _EMPTY, s.is_large,
+                      self._grain_area, s.n_mobile)
+
+    def _pairs(self) -> Pairs:
+        return Pairs(self._pair_i, self._pair_j, self._pair_shift, self._pair_rc2,
+                     self._pair_frac, self._pair_law, self._n_pairs)
+
+    def _cells(self) -> Cells:
+        return Cells(self._cell_of, self._cell_start, self._cell_fill, self._cell_items)
+
+    def _split(self) -> Split | Serial:
+        return (Split if self.parallel else Serial)(self._slab_col.size - 1, self._slab_col, self._slab_pair, self._col_pair,
+                     self._pair_flags, self._block_flags, self._defer if self.parallel else _EMPTY,
+                     self._defer_base, self._defer_pair, self._grain_mask, self._bufs,
+                     self._deep_out)
+
+    def _params(self) -> Params:
+        sc = self.scene
+        ch, o, pr = sc.chute, sc.output, sc.protocol
+        return Params(float(ch.length), float(ch.height), bool(ch.top_wall), bool(ch.base),
+                      float(self.gx), float(self.gy), float(pr.dt), float(sc.neighbor.skin),
+                      self.small_radius, self.max_radius, MAX_STEP_FRACTION, self._deep2,
+                      self._predict, float(self._inv_band_h), 1.0 / o.layer_width,
+                      self.n_layers if self.accumulate_profiles else 0, int(o.profile_stride))
+
+    def _work(self) -> Work:
+        return Work(self._layer_sums, self._band_parts, self._band_range, self._disp_range,
+                    self._block_status, self._profile_steps, self._diag)
 
     @property
     def _pair_arrays(self):
-        return (self._pair_i, self._pair_j, self._pair_shift, self._pair_rc2, self._pair_sig2,
-                self._pair_frac)
+        return (self._pair_i, self._pair_j, self._pair_shift, self._pair_rc2, self._pair_frac,
+                *self._pair_law)
 
     def _evaluate_forces(self) -> int:
-        s, c = self.state, self.scene.contact
-        args = (s.x, s.y, s.vx, s.vy)
-        p = self._pair_arrays
-        n = self._n_pairs[0]
-        if self.rotating:
-            return contact_forces_frictional(*args, s.omega, p[0], p[1], n, *p[2:], c.gamma_n,
-                                             c.gamma_s, c.mu, s.fx, s.fy, s.torque, self._deep2)
-        return contact_forces_frictionless(*args, p[0], p[1], n, *p[2:5], c.gamma_n, s.fx, s.fy,
-                                           self._deep2)
+        return contact_forces(self._law(), self._grains(), self._pairs(), self._split(),
+                              self._deep2)
 
     def advance(self, n_steps: int) -> None:
         """Advance ``n_steps`` steps; raises UnstableRunError at the first bad step.
@@ -295,56 +341,21 @@ class Engine:
             if status == st.OK:
                 continue
             if status == st.PAIR_OVERFLOW:
-                self._grow_pairs(int(self._diag[st.DIAG_PAIRS_NEEDED]))
+                if self._diag[st.DIAG_PAIRS_NEEDED] > self._pair_i.size:
+                    self._grow_pairs(int(self._diag[st.DIAG_PAIRS_NEEDED]))
+                if self._diag[st.DIAG_DEFER_NEEDED] > self._defer_pair.size:
+                    self._grow_defer(int(self._diag[st.DIAG_DEFER_NEEDED]))
                 resume = True  # the interrupted step continues from its rebuild
                 continue
             self._raise_unstable(status)
 
     def _call_kernel(self, n_steps: int, resume: bool):
-        s, sc = self.state, self.scene
-        c, ch, o = sc.contact, sc.chute, sc.output
         self._diag[st.DIAG_REBUILDS] = 0
-        n_layers = self.n_layers if self.accumulate_profiles else 0
-        common_tail = (o.layer_width, n_layers, o.profile_stride, self.step)
         if self.parallel:
-            none = np.zeros(0)
             numba.set_num_threads(min(self.n_threads, numba.config.NUMBA_NUM_THREADS))
-            status, done = advance_parallel(
-                s.x, s.y, s.vx, s.vy, s.omega if self.rotating else none, self._vdx, self._vdy,
-                self._wd if self.rotating else none, s.fx, s.fy,
-                s.torque if self.rotating else none, s.image_x, self._x_ref, self._y_ref,
-                s.radius, s.inv_mass, s.inv_inertia if self.rotating else none, s.is_large,
-                self._grain_area, s.n_mobile, self._predict, self.rotating, *self._pair_arrays,
-                self._n_pairs, self._cell_of, self._cell_start, self._cell_fill, self._cell_items,
-                self._disp_range, self._band_range, self._inv_band_h, ch.length, ch.height,
-                ch.top_wall, ch.base, c.gamma_n, c.gamma_s, c.mu, self.gx, self.gy,
-                sc.protocol.dt, sc.neighbor.skin, self.small_radius, self.max_radius,
-                MAX_STEP_FRACTION, self._deep2, *common_tail, self._layer_sums,
-                self._layer_parts, self._block_status, self._band_parts, self._slab_start, self._deep_out, self._profile_steps, n_steps, resume,
-                self._diag)
-        elif self.rotating:
-            status, done = advance_frictional(
-                s.x, s.y, s.vx, s.vy, s.omega, self._vdx, self._vdy, self._wd, s.fx, s.fy,
-                s.torque, s.image_x, self._x_ref, self._y_ref, s.radius, s.inv_mass,
-                s.inv_inertia, s.is_large, self._grain_area, s.n_mobile, self._predict, *self._pair_arrays,
-                self._n_pairs, self._cell_of,
-                self._cell_start, self._cell_fill, self._cell_items, self._disp_range,
-                self._band_range, self._inv_band_h, ch.length, ch.height, ch.top_wall, ch.base, c.gamma_n, c.gamma_s, c.mu,
-                self.gx, self.gy, sc.protocol.dt, sc.neighbor.skin, self.small_radius,
-                self.max_radius,
-                MAX_STEP_FRACTION, self._deep2, *common_tail, self._layer_sums,
-                self._profile_steps, n_steps, resume, self._diag)
-        else:
-            status, done = advance_frictionless(
-                s.x, s.y, s.vx, s.vy, self._vdx, self._vdy, s.fx, s.fy, s.image_x, self._x_ref,
-                self._y_ref, s.radius, s.inv_mass, s.is_large, self._grain_area, s.n_mobile, self._predict,
-                *self._pair_arrays, self._n_pairs, self._cell_of, self._cell_start, self._cell_fill,
-                self._cell_items, self._disp_range, self._band_range, self._inv_band_h,
-                ch.length, ch.height, ch.top_wall, ch.base, c.gamma_n,
-                self.gx, self.gy, sc.protocol.dt, sc.neighbor.skin, self.small_radius,
-                self.max_radius,
-                MAX_STEP_FRACTION, self._deep2, *common_tail, self._layer_sums,
-                self._profile_steps, n_steps, resume, self._diag)
+        status, done = advance(self._law(), self._grains(), self._pairs(), self._cells(),
+                               self._split(), self._params(), self._work(), self.step,
+                               int(n_steps), bool(resume))
         self.rebuilds += int(self._diag[st.DIAG_REBUILDS])
         return status, done
 
@@ -403,18 +414,20 @@ class Engine:
     def take_profiles(self) -> dict[str, np.ndarray]:
         """Layer means accumulated since the last call (NaN where empty); resets the sums."""
         n = int(self._profile_steps[0])
+        sums = self._layer_sums.sum(axis=0)  # over the grain blocks, in block order
+        count = sums[:, LAYER_COUNT]
         with np.errstate(invalid="ignore", divide="ignore"):
             out = {
                 "profile_steps": n,
-                "vx_layer": self._sum_vx / self._count,
-                "count_layer": self._count / n if n else np.full(self.n_layers, np.nan),
-                "count_large_layer": self._count_large / n if n else np.full(self.n_layers, np.nan),
-                "area_fraction_layer": (self._area / (n * self.scene.output.layer_width
-                                                      * self.scene.chute.length)
+                "vx_layer": sums[:, LAYER_VX] / count,
+                "count_layer": count / n if n else np.full(self.n_layers, np.nan),
+                "count_large_layer": sums[:, LAYER_LARGE] / n if n else np.full(self.n_layers, np.nan),
+                "area_fraction_layer": (sums[:, LAYER_AREA] / (n * self.scene.output.layer_width
+                                                               * self.scene.chute.length)
                                         if n else np.full(self.n_layers, np.nan)),
             }
             if self.rotating:
-                out["omega_layer"] = self._sum_omega / self._count
+                out["omega_layer"] = sums[:, LAYER_OMEGA] / count
         self._layer_sums[:] = 0.0
         self._profile_steps[0] = 0
         return out

@@ -11,6 +11,14 @@ from __future__ import annotations
 import types
 
 
+def _layer_columns(engine, rotating):
+    """The profile sums as the first kernels kept them (one array a column): views of the
+    engine's first block of sums (the baseline accumulates all grains there)."""
+    sums = engine._layer_sums[0]
+    cols = (sums[:, 0], sums[:, 1], sums[:, 2], sums[:, 3], sums[:, 4])
+    return cols if rotating else (cols[0],) + cols[2:]
+
+
 def attach(engine) -> None:
     from baseline_kernels.advance import advance_frictional, advance_frictionless
 
@@ -20,7 +28,7 @@ def attach(engine) -> None:
         self._diag[4] = 0
         n_layers = self.n_layers if self.accumulate_profiles else 0
         tail = (o.layer_width, n_layers, o.profile_stride, self.step)
-        pairs = (self._pair_i, self._pair_j, self._pair_shift, self._pair_rc2, self._pair_sig2,
+        pairs = (self._pair_i, self._pair_j, self._pair_shift, self._pair_rc2, self._pair_law[0],
                  self._pair_frac)
         if self.rotating:
             status, done = advance_frictional(
@@ -30,9 +38,8 @@ def attach(engine) -> None:
                 self._n_pairs, self._cell_of, self._cell_start, self._cell_fill,
                 self._cell_items, self._disp_range, ch.length, ch.height, ch.top_wall, ch.base,
                 c.gamma_n, c.gamma_s, c.mu, self.gx, self.gy, sc.protocol.dt, sc.neighbor.skin,
-                self.small_radius, self.max_radius, 0.2, *tail, self._sum_vx, self._sum_omega,
-                self._count, self._count_large, self._area, self._profile_steps, n_steps,
-                resume, self._diag)
+                self.small_radius, self.max_radius, 0.2, *tail, *_layer_columns(self, True),
+                self._profile_steps, n_steps, resume, self._diag)
         else:
             status, done = advance_frictionless(
                 s.x, s.y, s.vx, s.vy, self._vdx, self._vdy, s.fx, s.fy, s.image_x, self._x_ref,
@@ -40,8 +47,8 @@ def attach(engine) -> None:
                 *pairs, self._n_pairs, self._cell_of, self._cell_start, self._cell_fill,
                 self._cell_items, self._disp_range, ch.length, ch.height, ch.top_wall, ch.base,
                 c.gamma_n, self.gx, self.gy, sc.protocol.dt, sc.neighbor.skin,
-                self.small_radius, self.max_radius, 0.2, *tail, self._sum_vx, self._count,
-                self._count_large, self._area, self._profile_steps, n_steps, resume, self._diag)
+                self.small_radius, self.max_radius, 0.2, *tail, *_layer_columns(self, False),
+                self._profile_steps, n_steps, resume, self._diag)
         self.rebuilds += int(self._diag[4])
         return status, done
 

@@ -7,14 +7,48 @@ one FMA instruction, which rounds once instead of twice (slightly MORE accurate)
 shortens the force loop's dependency chain (measured: 14.9 -> 10.5 ns a pair). Results stay
 bit-reproducible for a given machine and build; the value-changing flags (reassociation,
 reciprocal approximations, no-NaN assumptions) stay off.
+
+``simd`` kernels are the contact laws' block passes (`sim.kernels.forces`): loops that read
+grain data through the pair indices and write a private block buffer. LLVM vectorises them
+only if it knows the buffer is not one of the arrays it reads, which it cannot prove for
+arrays passed as arguments; Numba's compiler has a flag for exactly that (``noalias``: every
+array pointer argument gets LLVM's noalias attribute) but no decorator option, so it is
+mapped to one here when this Numba has it (checked at import; 0.68.1 has). Without it the
+same code compiles to the scalar loop, with the same results. ``CHUTE_KERNELS_NOALIAS=0``
+forces the fallback (to measure or test it).
 """
 
 import functools
 import hashlib
+import inspect
 import os
+import re
 from pathlib import Path
 
 import numba
+
+
+def _enable_noalias() -> bool:
+    """Expose the compiler's ``noalias`` flag as a decorator option, if it is there and does
+    what it is used for here (Flags.noalias, honoured by the CPU calling convention)."""
+    if os.environ.get("CHUTE_KERNELS_NOALIAS", "1") == "0":
+        return False
+    try:
+        from numba.core import callconv, compiler, cpu, options
+
+        if "noalias" not in getattr(compiler.Flags, "options", {}):
+            return False
+        decorate = callconv.CPUCallConv.decorate_function
+        if "noalias" not in inspect.signature(decorate).parameters:
+            return False
+        if not hasattr(cpu.CPUTargetOptions, "noalias"):
+            cpu.CPUTargetOptions.noalias = options.TargetOptions.Mapping("noalias")
+        return True
+    except (ImportError, AttributeError, TypeError, ValueError):
+        return False
+
+
+NOALIAS = _enable_noalias()
 
 
 def _versioned_cache_dir() -> str:
@@ -22,12 +56,13 @@ def _versioned_cache_dir() -> str:
 
     Numba keys a cached function on its own file's timestamp only: a kernel whose callee
     (an inline law, a helper in another module) was edited would load stale machine code.
-    Putting the cache in a folder named after a hash of every file in sim/kernels makes any
-    edit compile afresh. The base is NUMBA_CACHE_DIR when set, else this package's
-    __pycache__ (or the user's cache folder when that is not writable).
+    Putting the cache in a folder named after a hash of every file in sim/kernels (and of
+    the noalias choice) makes any edit compile afresh. The base is NUMBA_CACHE_DIR when set,
+    else this package's __pycache__ (or the user's cache folder when that is not writable).
     """
     here = Path(__file__).resolve().parent
     digest = hashlib.sha256(b"".join(p.read_bytes() for p in sorted(here.glob("*.py"))))
+    digest.update(b"noalias" if NOALIAS else b"plain")
     base = numba.config.CACHE_DIR
     if not base:
         base = here / "__pycache__"
@@ -50,3 +85,21 @@ inline = functools.partial(numba.njit, inline="always", error_model="numpy", fas
 # the caller's LLVM module, where LLVM may still inline them, while Numba's own IR-level
 # inlining rejects calls with very many arguments.
 helper = kernel
+# A block pass that only reads its arrays and writes its buffer (see the module docstring):
+# a function of its own, so that its arguments carry the noalias attribute.
+simd = functools.partial(kernel, noalias=True) if NOALIAS else kernel
+
+
+def packed_ops(dispatcher, *args) -> dict[str, int]:
+    """Packed double-precision square roots, divisions and FMAs on 256-bit (ymm) registers
+    in the machine code of a kernel compiled for ``args`` (and called with them: pass
+    arguments it may write): the evidence that a loop was vectorised (scripts/bench_step.py
+    prints it, tests/sim_tests/test_simd.py asserts it). The kernel is compiled afresh, with
+    its own options: a kernel loaded from the cache, or only inlined into its callers, has
+    no assembly text to show."""
+    options = {k: v for k, v in dispatcher.targetoptions.items() if k not in ("cache", "nopython")}
+    fresh = numba.njit(**options)(dispatcher.py_func)
+    fresh(*args)
+    asm = "".join(fresh.inspect_asm().values())
+    return {op: len(re.findall(rf"\b{op}\w*\s+[^\n]*%ymm", asm))
+            for op in ("vsqrtpd", "vdivpd", "vfmadd")}

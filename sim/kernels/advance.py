@@ -1,8 +1,10 @@
 """The compiled run loop: n leapfrog steps per call, Python woken only at output steps.
 
-Two variants built from the same inline pieces, chosen once at setup by `sim.engine`:
-``advance_frictional`` (spin, torques, transverse force) and ``advance_frictionless`` (none
-of those arrays or arithmetic).
+One skeleton for every variant, specialised at compile time by the types of its arguments:
+the contact law's (`sim.kernels.contact`) selects the law, and with it whether spins and
+torques exist (a frictionless law has none of those arrays or that arithmetic); the split's
+selects the serial or the multi-threaded passes (`sim.kernels.parallel`), which give the
+same result.
 
 One step (kick-drift-kick, the two-part leapfrog of Rapaport's book):
   1. v += dt/2 (f/m + g), omega += dt/2 tau/I        (f, tau from the previous step)
@@ -13,184 +15,160 @@ One step (kick-drift-kick, the two-part leapfrog of Rapaport's book):
   6. every ``profile_stride`` steps: add the grains to the layer sums
 The damping forces see the velocity vd set in phase 1: v(t + dt/2) itself, or the second
 order estimate v(t + dt/2) + dt/2 a(t) of v(t + dt) (``predict``; see sim.kernels.integrate).
-Phases 5-6 of one step and phase 1 of the next run in one fused pass over the grains
-(`sim.kernels.integrate`); the arithmetic is the same, operation for operation.
+Phases 5-6 of one step and phases 1-2 of the next run in one pass over the grains, block by
+block (`sim.kernels.integrate`); the arithmetic is the same, operation for operation.
 
-Returns (status, steps completed) and writes diagnostics into ``diag``. A pair closer than
-sqrt(deep2) r_c stops the run in phase 4 (DEEP_OVERLAP, both grains in ``diag``). On PAIR_OVERFLOW
-the step is left after phase 2; call again with ``resume = True`` once the buffers are
-grown: the first step then starts at phase 3 with a rebuild.
+Returns (status, steps completed) and writes diagnostics into ``w.diag``. A pair closer than
+sqrt(deep2) r_c stops the run in phase 4 (DEEP_OVERLAP, both grains in ``diag``). On
+PAIR_OVERFLOW the step is left after phase 2; call again with ``resume = True`` once the
+buffers are grown: the first step then starts at phase 3 with a rebuild.
 """
 
+from numba.extending import overload
+
 from sim.kernels._jit import kernel
-from sim.kernels.forces import frictional_forces, frictionless_forces
-from sim.kernels.integrate import drift, kick_frictional, kick_frictionless
+from sim.kernels.forces import pair_forces, zero_forces
+from sim.kernels.integrate import kick_drift
 from sim.kernels.neighbors import build_pairs, store_reference
-from sim.kernels.status import (DEEP_OVERLAP, DIAG_GRAIN, DIAG_PAIRS_NEEDED, DIAG_PARTNER,
-                                DIAG_REBUILDS, DIAG_STATUS, DIAG_STEP, OK, PAIR_OVERFLOW)
+from sim.kernels.layout import Split
+from sim.kernels.parallel import build_pairs_parallel, forces_parallel, kick_drift_parallel
+from sim.kernels.status import (DEEP_OVERLAP, DIAG_DEFER_NEEDED, DIAG_GRAIN, DIAG_PAIRS_NEEDED,
+                                DIAG_PARTNER, DIAG_REBUILDS, DIAG_STATUS, DIAG_STEP, OK,
+                                PAIR_OVERFLOW)
+
+
+# The serial or the threaded passes, chosen by the type of the split (`sim.kernels.layout`:
+# ``Serial`` or ``Split``) when the skeleton is compiled: a serial run compiles none of the
+# threaded passes.
+def rebuild(law, g, pairs, cells, split, p):
+    """A new pair list (the threaded build also flags the slabs' shared grains); returns
+    the number of pairs, which may exceed the arrays (overflow)."""
+
+
+def forces(law, g, pairs, split, deep2):
+    """Add the contact forces (f zeroed by the kick); returns the last deep pair or -1."""
+
+
+def kicks(law, g, p, w, split, finish, start_next, accumulate, do_drift):
+    """The kicks and the drift of every grain block (`sim.kernels.integrate`)."""
+
+
+def _threaded(split):
+    return split.instance_class is Split
+
+
+@overload(rebuild)
+def _rebuild(law, g, pairs, cells, split, p):
+    if _threaded(split):
+        return lambda law, g, pairs, cells, split, p: build_pairs_parallel(law, g, pairs, cells,
+                                                                             split, p)
+    return lambda law, g, pairs, cells, split, p: build_pairs(law, g, pairs, cells, p,
+                                                              split.col_pair)
+
+
+@overload(forces)
+def _forces(law, g, pairs, split, deep2):
+    if _threaded(split):
+        return lambda law, g, pairs, split, deep2: forces_parallel(law, g, pairs, split, deep2)
+    def serial(law, g, pairs, split, deep2):
+        first = split.threads - 1  # 0, at run time (a literal would specialise pair_forces)
+        return pair_forces(law, g, pairs, split, first, first, pairs.count[0], deep2,
+                           split.bufs[0], first)
+    return serial
+
+
+@overload(kicks)
+def _kicks(law, g, p, w, split, finish, start_next, accumulate, do_drift):
+    if _threaded(split):
+        def threaded(law, g, p, w, split, finish, start_next, accumulate, do_drift):
+            return kick_drift_parallel(law, g, p, w, finish, start_next, accumulate, do_drift)
+        return threaded
+
+    def serial(law, g, p, w, split, finish, start_next, accumulate, do_drift):
+        return kick_drift(law, g, p, w, finish, start_next, accumulate, do_drift)
+    return serial
 
 
 @kernel
-def deep_overlap(diag, pair_i, pair_j, k, step, n_pairs_io, n_pairs):
+def contact_forces(law, g, pairs, split, deep2):
+    """Zero f and add every contact force (the first step, tests, benchmarks); returns the
+    index of a pair closer than sqrt(deep2) r_c, or -1."""
+    zero_forces(law, g, 0)
+    return forces(law, g, pairs, split, deep2)
+
+
+@kernel
+def deep_overlap(w, pairs, k, step, n_pairs):
     """Record a pair overlapping beyond the bound (the step's forces are computed, its
     closing kick is not applied) and return the status."""
-    diag[DIAG_STATUS] = DEEP_OVERLAP
-    diag[DIAG_GRAIN] = pair_i[k]
-    diag[DIAG_PARTNER] = pair_j[k]
-    diag[DIAG_STEP] = step
-    n_pairs_io[0] = n_pairs
+    w.diag[DIAG_STATUS] = DEEP_OVERLAP
+    w.diag[DIAG_GRAIN] = pairs.i[k]
+    w.diag[DIAG_PARTNER] = pairs.j[k]
+    w.diag[DIAG_STEP] = step
+    pairs.count[0] = n_pairs
     return DEEP_OVERLAP
 
 
 @kernel
-def finish_rebuild(n_pairs, pair_i, x, y, image_x, x_ref, y_ref, n_mobile, period, disp_range,
-                   diag, step, n_pairs_io):
+def finish_rebuild(n_pairs, g, pairs, split, p, w, step):
     """After a pair-list build: count it, and either record a buffer overflow (return
     True; the caller grows the buffers and resumes) or take the new reference positions."""
-    diag[DIAG_REBUILDS] += 1
-    if n_pairs > pair_i.size:
-        diag[DIAG_STATUS] = PAIR_OVERFLOW
-        diag[DIAG_PAIRS_NEEDED] = n_pairs
-        diag[DIAG_STEP] = step
-        n_pairs_io[0] = 0
+    w.diag[DIAG_REBUILDS] += 1
+    needed = split.defer_base[split.threads]
+    if n_pairs > pairs.i.size or needed > split.defer_pair.size:
+        w.diag[DIAG_STATUS] = PAIR_OVERFLOW
+        w.diag[DIAG_PAIRS_NEEDED] = n_pairs
+        w.diag[DIAG_DEFER_NEEDED] = needed
+        w.diag[DIAG_STEP] = step
+        pairs.count[0] = 0
         return True
-    store_reference(x, y, image_x, x_ref, y_ref, n_mobile, period)
-    disp_range[0] = 0.0
-    disp_range[1] = 0.0
+    store_reference(g, p.period)
+    w.disp_range[0] = 0.0
+    w.disp_range[1] = 0.0
     return False
 
 
 @kernel
-def zero_base_forces(fx, fy, torque, n_mobile, rotating):
-    """The base disks' force sums (the mobile ones were zeroed by the kick)."""
-    for b in range(n_mobile, fx.size):
-        fx[b] = 0.0
-        fy[b] = 0.0
-        if rotating:
-            torque[b] = 0.0
-
-
-@kernel
-def stopped(diag, status, step, n_pairs_io, n_pairs):
+def stopped(w, pairs, status, step, n_pairs):
     """Record a drift that found a grain outside the physical range; return the status."""
-    diag[DIAG_STATUS] = status
-    diag[DIAG_STEP] = step
-    n_pairs_io[0] = n_pairs
+    w.diag[DIAG_STATUS] = status
+    w.diag[DIAG_STEP] = step
+    pairs.count[0] = n_pairs
     return status
 
 
 @kernel
-def advance_frictionless(
-        x, y, vx, vy, vdx, vdy, fx, fy, image_x, x_ref, y_ref, radius, inv_mass, is_large, grain_area,
-        n_mobile, predict, pair_i, pair_j, pair_shift, pair_rc2, pair_sig2, pair_frac, n_pairs_io,
-        cell_of, cell_start, cell_fill, cell_items, disp_range, band_range, inv_band_h,
-        period, top, use_top, use_base, gamma_n, gx, gy, dt, skin, small_radius, max_radius, max_step_fraction, deep2,
-        layer_width, n_layers, profile_stride, step0, layer_sums,
-        n_profile_steps, n_steps, resume, diag):
+def advance(law, g, pairs, cells, split, p, w, step0, n_steps, resume):
     if n_steps <= 0:
         return OK, 0
-    half_dt = 0.5 * dt
-    inv_layer_width = 1.0 / layer_width
-    limit2 = 0.25 * skin * skin
-    has_fixed = x.size > n_mobile
-    n_pairs = n_pairs_io[0]
-    diag[DIAG_GRAIN] = -1
-    if not resume:  # open the first step
-        kick_frictionless(vx, vy, fx, fy, inv_mass, 0, n_mobile, gx, gy, half_dt, False, True,
-                          False, y, grain_area, is_large, inv_layer_width, n_layers,
-                          layer_sums, predict, vdx, vdy)
-        st = drift(x, y, vx, vy, image_x, x_ref, y_ref, radius, n_mobile, period, dt, top,
-                   use_top, use_base, max_step_fraction, has_fixed, disp_range, diag,
-                   predict, vdy, band_range, inv_band_h)
-        if st != OK:  # n_pairs_io keeps its value
-            return stopped(diag, st, step0, n_pairs_io, n_pairs), 0
+    limit2 = 0.25 * p.skin * p.skin
+    n_pairs = pairs.count[0]
+    w.diag[DIAG_GRAIN] = -1
+    if not resume:  # open the first step (with runtime flags: literal True / False would
+        # compile a second copy of the passes, specialised to them)
+        no, yes = resume, not resume
+        st = kicks(law, g, p, w, split, no, yes, no, yes)
+        if st != OK:  # pairs.count keeps its value
+            return stopped(w, pairs, st, step0, n_pairs), 0
     for s in range(n_steps):
-        if resume and s == 0 or disp_range[0] ** 2 + disp_range[1] ** 2 > limit2:
-            n_pairs = build_pairs(x, y, image_x, radius, n_mobile, period, skin, small_radius, max_radius,
-                                  cell_of, cell_start, cell_fill, cell_items, pair_i, pair_j,
-                                  pair_shift, pair_rc2, pair_sig2, pair_frac)
-            if finish_rebuild(n_pairs, pair_i, x, y, image_x, x_ref, y_ref, n_mobile, period,
-                              disp_range, diag, step0 + s, n_pairs_io):
+        if resume and s == 0 or w.disp_range[0] ** 2 + w.disp_range[1] ** 2 > limit2:
+            n_pairs = rebuild(law, g, pairs, cells, split, p)
+            if finish_rebuild(n_pairs, g, pairs, split, p, w, step0 + s):
                 return PAIR_OVERFLOW, s
-        zero_base_forces(fx, fy, fx, n_mobile, False)  # no torque: fx stands in, unwritten
-        deep = frictionless_forces(x, y, vdx, vdy, pair_i, pair_j, 0, n_pairs, pair_shift,
-                                   pair_rc2, pair_sig2, gamma_n, deep2, fx, fy)
+            pairs.count[0] = n_pairs
+        zero_forces(law, g, g.n_mobile)  # the base disks' (the kick zeroed the others)
+        deep = forces(law, g, pairs, split, p.deep2)
         if deep >= 0:
-            return deep_overlap(diag, pair_i, pair_j, deep, step0 + s, n_pairs_io, n_pairs), s
-        accumulate = n_layers > 0 and (step0 + s + 1) % profile_stride == 0
+            return deep_overlap(w, pairs, deep, step0 + s, n_pairs), s
+        accumulate = p.n_layers > 0 and (step0 + s + 1) % p.profile_stride == 0
         more = s + 1 < n_steps
-        kick_frictionless(vx, vy, fx, fy, inv_mass, 0, n_mobile, gx, gy, half_dt, True, more,
-                          accumulate, y, grain_area, is_large, inv_layer_width, n_layers,
-                          layer_sums, predict, vdx, vdy)
+        st = kicks(law, g, p, w, split, True, more, accumulate, more)
         if accumulate:
-            n_profile_steps[0] += 1
+            w.n_profile_steps[0] += 1
         if not more:
             break
-        st = drift(x, y, vx, vy, image_x, x_ref, y_ref, radius, n_mobile, period, dt, top,
-                   use_top, use_base, max_step_fraction, has_fixed, disp_range, diag,
-                   predict, vdy, band_range, inv_band_h)
         if st != OK:
-            return stopped(diag, st, step0 + s + 1, n_pairs_io, n_pairs), s + 1
-    n_pairs_io[0] = n_pairs
-    diag[DIAG_STATUS] = OK
-    return OK, n_steps
-
-
-@kernel
-def advance_frictional(
-        x, y, vx, vy, omega, vdx, vdy, wd, fx, fy, torque, image_x, x_ref, y_ref, radius,
-        inv_mass, inv_inertia, is_large, grain_area, n_mobile, predict, pair_i, pair_j, pair_shift, pair_rc2,
-        pair_sig2, pair_frac, n_pairs_io, cell_of, cell_start, cell_fill, cell_items, disp_range,
-        band_range, inv_band_h, period, top, use_top, use_base, gamma_n, gamma_s, mu, gx, gy, dt, skin, small_radius, max_radius,
-        max_step_fraction, deep2, layer_width, n_layers, profile_stride, step0,
-        layer_sums, n_profile_steps, n_steps, resume, diag):
-    if n_steps <= 0:
-        return OK, 0
-    half_dt = 0.5 * dt
-    inv_layer_width = 1.0 / layer_width
-    limit2 = 0.25 * skin * skin
-    has_fixed = x.size > n_mobile
-    n_pairs = n_pairs_io[0]
-    diag[DIAG_GRAIN] = -1
-    if not resume:
-        kick_frictional(vx, vy, omega, fx, fy, torque, inv_mass, inv_inertia, 0, n_mobile, gx,
-                        gy, half_dt, False, True, False, y, grain_area, is_large, inv_layer_width,
-                        n_layers, layer_sums, predict,
-                        vdx, vdy, wd)
-        st = drift(x, y, vx, vy, image_x, x_ref, y_ref, radius, n_mobile, period, dt, top,
-                   use_top, use_base, max_step_fraction, has_fixed, disp_range, diag,
-                   predict, vdy, band_range, inv_band_h)
-        if st != OK:  # n_pairs_io keeps its value
-            return stopped(diag, st, step0, n_pairs_io, n_pairs), 0
-    for s in range(n_steps):
-        if resume and s == 0 or disp_range[0] ** 2 + disp_range[1] ** 2 > limit2:
-            n_pairs = build_pairs(x, y, image_x, radius, n_mobile, period, skin, small_radius, max_radius,
-                                  cell_of, cell_start, cell_fill, cell_items, pair_i, pair_j,
-                                  pair_shift, pair_rc2, pair_sig2, pair_frac)
-            if finish_rebuild(n_pairs, pair_i, x, y, image_x, x_ref, y_ref, n_mobile, period,
-                              disp_range, diag, step0 + s, n_pairs_io):
-                return PAIR_OVERFLOW, s
-        zero_base_forces(fx, fy, torque, n_mobile, True)
-        deep = frictional_forces(x, y, vdx, vdy, wd, pair_i, pair_j, 0, n_pairs, pair_shift,
-                                 pair_rc2, pair_sig2, pair_frac, gamma_n, gamma_s, mu, deep2,
-                                 fx, fy, torque)
-        if deep >= 0:
-            return deep_overlap(diag, pair_i, pair_j, deep, step0 + s, n_pairs_io, n_pairs), s
-        accumulate = n_layers > 0 and (step0 + s + 1) % profile_stride == 0
-        more = s + 1 < n_steps
-        kick_frictional(vx, vy, omega, fx, fy, torque, inv_mass, inv_inertia, 0, n_mobile, gx,
-                        gy, half_dt, True, more, accumulate, y, grain_area, is_large, inv_layer_width,
-                        n_layers, layer_sums, predict,
-                        vdx, vdy, wd)
-        if accumulate:
-            n_profile_steps[0] += 1
-        if not more:
-            break
-        st = drift(x, y, vx, vy, image_x, x_ref, y_ref, radius, n_mobile, period, dt, top,
-                   use_top, use_base, max_step_fraction, has_fixed, disp_range, diag,
-                   predict, vdy, band_range, inv_band_h)
-        if st != OK:
-            return stopped(diag, st, step0 + s + 1, n_pairs_io, n_pairs), s + 1
-    n_pairs_io[0] = n_pairs
-    diag[DIAG_STATUS] = OK
+            return stopped(w, pairs, st, step0 + s + 1, n_pairs), s + 1
+    pairs.count[0] = n_pairs
+    w.diag[DIAG_STATUS] = OK
     return OK, n_steps

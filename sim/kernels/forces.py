@@ -1,109 +1,108 @@
-"""Contact forces over the pair list: a frictional and a frictionless variant.
+"""Contact forces over the pair list, a block of BLOCK pairs at a time.
 
-What a pair needs besides the positions and velocities is computed once per neighbour
-build (`sim.kernels.neighbors.build_pairs`): the periodic shift of its x separation, its
-squared contact distance, sigma_ij**2, and R_i / (R_i + R_j) (contact point). That saves
-two random loads and the nearest-image branches per pair and step (measured: 12.6 -> 10.0
-ns a pair); x must then not be wrapped between builds, and it is not (the drift leaves it
-continuous; the build wraps it).
+Per block: the contact law's block pass (`sim.kernels.contact.block`) reads the two grains
+of each pair through the pair indices and writes the pair's force terms into rows of a
+block buffer, with no branch (pairs out of contact get zero terms); with the noalias
+attribute (`sim.kernels._jit.simd`) LLVM vectorises it, 4 pairs a vector on AVX2 (packed
+vsqrtpd / vdivpd: `scripts/bench_step.py` checks the assembly). A scalar loop then adds the
+terms to the grains. The law arithmetic and the order of the additions are those of a plain
+scalar loop over the pairs, so the forces are bit-identical to it. The buffer (a few KB)
+stays in the L1 cache, at any chute size.
 
-The frictionless variant (no transverse force, MODEL.md) has no angular arrays and no
-tangential arithmetic at all, so a scene without rotation pays nothing for it. Forces are
-accumulated into fx, fy (and torque), which the caller zeroes, over the pairs k0 <= k < k1
-(the parallel kernels give each thread a range and its own force arrays); the loops return
-the index of the last pair overlapping by more than the bound (r < sqrt(deep2) r_c), or -1; fixed base disks receive
-forces too (harmless: their inverse mass is zero) so the loop has no branch on them.
+What a pair needs besides the positions and velocities is computed once per neighbour build
+(`sim.kernels.neighbors.build_pairs`): the periodic shift of its x separation, (R_i + R_j)**2,
+R_i / (R_i + R_j) and the law's own constants. x must then not be wrapped between builds,
+and it is not (the drift leaves it continuous; the build wraps it). Fixed base disks
+receive forces too (harmless: their inverse mass is zero), so the loops have no branch on
+them.
+
+Threads (`sim.kernels.parallel`) each take a slab of the list. A grain whose pairs lie in
+two slabs is flagged at the build (``flags``); its terms are not added by the threads but
+copied into ``defer`` and added after them in list order, which is the order the serial
+loop adds them in: the forces do not depend on the number of threads, bit for bit.
 """
 
-import math
+import numpy as np
 
-from sim.kernels._jit import inline, kernel
-from sim.kernels.pairs import repulsion_over_r, transverse_force
-
-
-@inline
-def frictionless_forces(x, y, vx, vy, pair_i, pair_j, k0, k1, pair_shift, pair_rc2, pair_sig2,
-                        gamma_n, deep2, fx, fy):
-    deep = -1
-    for k in range(k0, k1):
-        i = pair_i[k]
-        j = pair_j[k]
-        dx = x[i] - x[j] + pair_shift[k]
-        dy = y[i] - y[j]
-        r2 = dx * dx + dy * dy
-        rc2 = pair_rc2[k]
-        if r2 >= rc2:
-            continue
-        if r2 < deep2 * rc2:  # overlap beyond the bound (rare: a predictable branch)
-            deep = k
-        inv_r2 = 1.0 / r2
-        f_over_r = repulsion_over_r(inv_r2, pair_sig2[k])
-        # normal damping -gamma_n (v_ij . rhat), as a multiple of r_ij / r
-        f_over_r -= gamma_n * ((vx[i] - vx[j]) * dx + (vy[i] - vy[j]) * dy) * inv_r2
-        fx[i] += f_over_r * dx
-        fy[i] += f_over_r * dy
-        fx[j] -= f_over_r * dx
-        fy[j] -= f_over_r * dy
-    return deep
+from sim.kernels import contact
+from sim.kernels._jit import helper, inline
+from sim.kernels.layout import BLOCK
 
 
 @inline
-def frictional_forces(x, y, vx, vy, omega, pair_i, pair_j, k0, k1, pair_shift, pair_rc2,
-                      pair_sig2, pair_frac, gamma_n, gamma_s, mu, deep2, fx, fy, torque):
+def add_block(law, g, pairs, b0, m, buf):
+    """Add the terms of pairs b0 <= k < b0 + m (columns of buf) to their grains, in list
+    order."""
+    for t in range(m):
+        k = b0 + np.uint64(t)
+        contact.add_i(law, g, buf, t, BLOCK, pairs.i[k])
+        contact.add_j(law, g, buf, t, BLOCK, pairs.j[k])
+
+
+@inline
+def add_block_flagged(law, g, pairs, flags, b0, m, buf, defer, slot):
+    """`add_block` for a block holding flagged pairs: a flagged pair's terms go to the next
+    slot of defer instead, for its flagged grain(s). Returns the next free slot."""
+    rows = contact.n_out(law)
+    cap = defer.size // rows
+    for t in range(m):
+        k = b0 + np.uint64(t)
+        i = pairs.i[k]
+        j = pairs.j[k]
+        f = flags[k]
+        if f == 0:
+            contact.add_i(law, g, buf, t, BLOCK, i)
+            contact.add_j(law, g, buf, t, BLOCK, j)
+        else:
+            for q in range(rows):
+                defer[q * cap + slot] = buf[q * BLOCK + t]
+            if not f & 1:
+                contact.add_i(law, g, buf, t, BLOCK, i)
+            if not f & 2:
+                contact.add_j(law, g, buf, t, BLOCK, j)
+            slot += 1
+    return slot
+
+
+@helper
+def pair_forces(law, g, pairs, split, part, k0, k1, deep2, buf, slot):
+    """Add the forces of pairs k0 <= k < k1, which are part ``part`` of the list (deferring
+    the flagged grains' terms from slot on); returns the last pair closer than
+    sqrt(deep2) r_c, or -1. A block with no flagged pair (split.block_flags, set by
+    `sim.kernels.parallel.classify`: all blocks on one thread) takes the plain loop."""
     deep = -1
-    for k in range(k0, k1):
-        i = pair_i[k]
-        j = pair_j[k]
-        dx = x[i] - x[j] + pair_shift[k]
-        dy = y[i] - y[j]
-        r2 = dx * dx + dy * dy
-        rc2 = pair_rc2[k]
-        if r2 >= rc2:
-            continue
-        if r2 < deep2 * rc2:
-            deep = k
-        r = math.sqrt(r2)
-        inv_r = 1.0 / r
-        nx = dx * inv_r
-        ny = dy * inv_r
-        dvx = vx[i] - vx[j]
-        dvy = vy[i] - vy[j]
-        f_normal = repulsion_over_r(inv_r * inv_r, pair_sig2[k]) * r - gamma_n * (dvx * nx + dvy * ny)
-        # contact point a_i = r sigma_i / (sigma_i + sigma_j) from centre i (MODEL.md)
-        a_i = pair_frac[k] * r
-        a_j = r - a_i
-        v_s = -dvx * ny + dvy * nx - (a_i * omega[i] + a_j * omega[j])
-        f_t = transverse_force(v_s, f_normal, mu, gamma_s)
-        # total force along rhat and shat = (-ny, nx)
-        gx = f_normal * nx - f_t * ny
-        gy = f_normal * ny + f_t * nx
-        fx[i] += gx
-        fy[i] += gy
-        fx[j] -= gx
-        fy[j] -= gy
-        torque[i] -= a_i * f_t
-        torque[j] -= a_j * f_t
+    first = k0 // BLOCK + part
+    for b0 in range(k0, k1, BLOCK):
+        m = min(BLOCK, k1 - b0)
+        ub0 = np.uint64(b0)
+        deep = max(deep, contact.block(law, g, pairs, ub0, m, deep2, buf))
+        if split.block_flags[first + (b0 - k0) // BLOCK]:
+            slot = add_block_flagged(law, g, pairs, split.flags, ub0, m, buf, split.defer, slot)
+        else:
+            add_block(law, g, pairs, ub0, m, buf)
     return deep
 
 
-@kernel
-def contact_forces_frictionless(x, y, vx, vy, pair_i, pair_j, n_pairs, pair_shift, pair_rc2,
-                                pair_sig2, gamma_n, fx, fy, deep2=0.0):
-    """Zero fx, fy and add all contact forces (for the first step and for tests); returns
-    the index of a pair overlapping beyond the bound (r**2 < deep2 * r_c**2), or -1."""
-    fx[:] = 0.0
-    fy[:] = 0.0
-    return frictionless_forces(x, y, vx, vy, pair_i, pair_j, 0, n_pairs, pair_shift, pair_rc2,
-                               pair_sig2, gamma_n, deep2, fx, fy)
+@helper
+def add_deferred(law, g, pairs, split):
+    """The terms the threads left in split.defer, added in list order (slot order)."""
+    defer = split.defer
+    cap = defer.size // contact.n_out(law)
+    for s in range(split.defer_base[split.threads]):
+        k = split.defer_pair[s]
+        f = split.flags[k]
+        if f & 1:
+            contact.add_i(law, g, defer, s, cap, pairs.i[k])
+        if f & 2:
+            contact.add_j(law, g, defer, s, cap, pairs.j[k])
 
 
-@kernel
-def contact_forces_frictional(x, y, vx, vy, omega, pair_i, pair_j, n_pairs, pair_shift, pair_rc2,
-                              pair_sig2, pair_frac, gamma_n, gamma_s, mu, fx, fy, torque,
-                              deep2=0.0):
-    fx[:] = 0.0
-    fy[:] = 0.0
-    torque[:] = 0.0
-    return frictional_forces(x, y, vx, vy, omega, pair_i, pair_j, 0, n_pairs, pair_shift,
-                             pair_rc2, pair_sig2, pair_frac, gamma_n, gamma_s, mu, deep2, fx, fy,
-                             torque)
+@inline
+def zero_forces(law, g, first):
+    """f (and the torques) of grains first.. set to zero."""
+    for b in range(first, g.fx.size):
+        g.fx[b] = 0.0
+        g.fy[b] = 0.0
+    if contact.rotates(law):
+        for b in range(first, g.torque.size):
+            g.torque[b] = 0.0

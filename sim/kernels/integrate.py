@@ -3,10 +3,12 @@
 Only the mobile grains (indices < n_mobile) are integrated; base disks never move. Between
 two force evaluations a grain needs the closing half kick of step k, its contribution to
 the layer profiles (full-step velocity), the opening half kick of step k+1, then the drift.
-The kicks, the profile sums and the damping velocities (below) are fused into one pass
-(`kick_*`); the drift is a second
-pass, kept separate because its rare branches (wall, checks) slow a fused loop down by an
-order of magnitude (measured: 55 ns against 4 ns a grain). The drift does not wrap x into
+The grains are taken in blocks of GRAIN_BLOCK (`sim.kernels.layout`): per block, the kicks,
+the profile sums and the damping velocities (below) in one loop (`kick_block`), then the
+drift in a second loop over the same, cached, grains (`drift_block`), kept separate because
+its rare branches (wall, checks) slow a fused loop down by an order of magnitude (measured:
+55 ns against 4 ns a grain). Each block keeps its own profile sums and displacement ranges,
+so threads can share out the blocks and the result does not depend on how many there are. The drift does not wrap x into
 the periodic box: the pair list stores each pair's periodic shift, so x stays continuous
 until the next neighbour build wraps it (x + image_x * period is the unwrapped position
 at all times).
@@ -24,100 +26,66 @@ import math
 
 import numpy as np
 
+from sim.kernels import contact
 from sim.kernels._jit import helper
-from sim.kernels.status import BELOW_BASE, NONFINITE, OK, TOO_FAST
+from sim.kernels.layout import GRAIN_BLOCK
+from sim.kernels.status import BELOW_BASE, DIAG_GRAIN, NONFINITE, OK, TOO_FAST
 
-# Columns of the (n_layers, 5) profile accumulator: sums of vx and omega, grain count,
+# Columns of a block's (n_layers, 5) profile sums: sums of vx and omega, grain count,
 # large-grain count, grain area, over the accumulated steps.
 LAYER_VX, LAYER_OMEGA, LAYER_COUNT, LAYER_LARGE, LAYER_AREA = 0, 1, 2, 3, 4
 N_LAYER_SUMS = 5
 
 
+def n_grain_blocks(n_mobile: int) -> int:
+    return max(-(-n_mobile // GRAIN_BLOCK), 1)
+
+
 @helper
-def kick_frictionless(vx, vy, fx, fy, inv_mass, g0, g1, gx, gy, half_dt, finish, start_next,
-                      accumulate, y, grain_area, is_large, inv_layer_width, n_layers,
-                      layer_sums, predict, vdx, vdy):
+def kick_block(law, g, a0, a1, p, finish, start_next, accumulate, sums):
     """finish: closing half kick; accumulate: add full-step values to the layer sums;
     start_next: opening half kick of the next step (same f, so the same increment), the
-    velocity the next force evaluation damps with, vd (with ``predict`` the estimate
-    v(t + dt) = v(t + dt/2) + dt/2 a(t); without, vd is v itself: the caller passes the
+    velocity the next force evaluation damps with, vd (with ``p.predict`` the estimate
+    v(t + dt) = v(t + dt/2) + dt/2 a(t); without, vd is v itself: the engine passes the
     velocity arrays as vd), and f zeroed for that evaluation (the base disks' entries are
-    zeroed by the caller). Grains g0 <= i < g1 (all mobile grains, or one thread's block)."""
-    for i in range(g0, g1):
-        ax = half_dt * (fx[i] * inv_mass[i] + gx)
-        ay = half_dt * (fy[i] * inv_mass[i] + gy)
+    zeroed by the caller). Grains a0 <= i < a1."""
+    rotates = contact.rotates(law)
+    half_dt = 0.5 * p.dt
+    gx, gy, predict = p.gx, p.gy, p.predict
+    inv_layer_width, n_layers = p.inv_layer_width, p.n_layers
+    vx, vy, omega, y = g.vx, g.vy, g.omega, g.y
+    for i in range(a0, a1):
+        ax = half_dt * (g.fx[i] * g.inv_mass[i] + gx)
+        ay = half_dt * (g.fy[i] * g.inv_mass[i] + gy)
+        aw = half_dt * g.torque[i] * g.inv_inertia[i] if rotates else 0.0
         if finish:
             vx[i] += ax
             vy[i] += ay
+            if rotates:
+                omega[i] += aw
         if accumulate and y[i] >= 0.0:
             layer = int(y[i] * inv_layer_width)  # y >= 0: truncation is floor
             if layer < n_layers:  # one row of 5 sums a layer: one cache line to update
-                layer_sums[layer, LAYER_VX] += vx[i]
-                layer_sums[layer, LAYER_COUNT] += 1.0
-                layer_sums[layer, LAYER_LARGE] += is_large[i]
-                layer_sums[layer, LAYER_AREA] += grain_area[i]
+                sums[layer, LAYER_VX] += vx[i]
+                if rotates:
+                    sums[layer, LAYER_OMEGA] += omega[i]
+                sums[layer, LAYER_COUNT] += 1.0
+                sums[layer, LAYER_LARGE] += g.is_large[i]
+                sums[layer, LAYER_AREA] += g.area[i]
         if start_next:
             vx[i] += ax
             vy[i] += ay
-            if predict:  # otherwise vdx, vdy ARE vx, vy (the engine passes the same arrays)
-                vdx[i] = vx[i] + ax
-                vdy[i] = vy[i] + ay
-            fx[i] = 0.0  # f is spent: zero it for the next evaluation (saves a pass)
-            fy[i] = 0.0
-
-
-@helper
-def kick_frictional(vx, vy, omega, fx, fy, torque, inv_mass, inv_inertia, g0, g1, gx, gy,
-                    half_dt, finish, start_next, accumulate, y, grain_area, is_large, inv_layer_width,
-                    n_layers, layer_sums, predict, vdx, vdy, wd):
-    """As `kick_frictionless`, with the spin kicked alongside the velocity."""
-    for i in range(g0, g1):
-        ax = half_dt * (fx[i] * inv_mass[i] + gx)
-        ay = half_dt * (fy[i] * inv_mass[i] + gy)
-        aw = half_dt * torque[i] * inv_inertia[i]
-        if finish:
-            vx[i] += ax
-            vy[i] += ay
-            omega[i] += aw
-        if accumulate and y[i] >= 0.0:
-            layer = int(y[i] * inv_layer_width)  # y >= 0: truncation is floor
-            if layer < n_layers:
-                layer_sums[layer, LAYER_VX] += vx[i]
-                layer_sums[layer, LAYER_OMEGA] += omega[i]
-                layer_sums[layer, LAYER_COUNT] += 1.0
-                layer_sums[layer, LAYER_LARGE] += is_large[i]
-                layer_sums[layer, LAYER_AREA] += grain_area[i]
-        if start_next:
-            vx[i] += ax
-            vy[i] += ay
-            omega[i] += aw
-            if predict:  # otherwise vdx, vdy, wd ARE vx, vy, omega
-                vdx[i] = vx[i] + ax
-                vdy[i] = vy[i] + ay
-                wd[i] = omega[i] + aw
-            fx[i] = 0.0
-            fy[i] = 0.0
-            torque[i] = 0.0
-
-
-@helper
-def drift(x, y, vx, vy, image_x, x_ref, y_ref, radius, n_mobile, period, dt, top, use_top,
-          use_base, max_step_fraction, has_fixed, disp_range, diag, predict, vdy, band_range,
-          inv_band_h):
-    """x += dt v with the top wall and the checks; returns a status bit (OK when all is well).
-
-    Also stores in disp_range the half range (x, y) of the displacements since the last
-    neighbour build that decides the next rebuild (`rebuild_range`); band_range is its work
-    array.
-    """
-    reset_bands(band_range)
-    status, bad = drift_block(x, y, vx, vy, image_x, x_ref, y_ref, radius, 0, n_mobile, period,
-                              dt, top, use_top, use_base, max_step_fraction, predict, vdy,
-                              band_range, inv_band_h)
-    if status != OK:
-        diag[1] = bad
-    rebuild_range(band_range, has_fixed, disp_range)
-    return status
+            if rotates:
+                omega[i] += aw
+            if predict:  # otherwise vdx, vdy, wd ARE vx, vy, omega (the same arrays)
+                g.vdx[i] = vx[i] + ax
+                g.vdy[i] = vy[i] + ay
+                if rotates:
+                    g.wd[i] = omega[i] + aw
+            g.fx[i] = 0.0  # f is spent: zero it for the next evaluation (saves a pass)
+            g.fy[i] = 0.0
+            if rotates:
+                g.torque[i] = 0.0
 
 
 @helper
@@ -174,15 +142,18 @@ def rebuild_range(band_range, has_fixed, disp_range):
 
 
 @helper
-def drift_block(x, y, vx, vy, image_x, x_ref, y_ref, radius, g0, g1, period, dt, top, use_top,
-                use_base, max_step_fraction, predict, vdy, band_range, inv_band_h):
-    """The drift of grains g0 <= i < g1: returns (status, first bad grain or -1), and widens
-    band_range[band] (lowest and highest x and y displacement since the last build) with
-    each grain's, its band being its height at the build times inv_band_h."""
+def drift_block(g, a0, a1, p, band_range):
+    """x += dt v for grains a0 <= i < a1, with the top wall and the checks: returns (status,
+    first bad grain or -1), and widens band_range[band] (lowest and highest x and y
+    displacement since the last build) with each grain's, its band being its height at the
+    build times p.inv_band_h."""
+    x, y, vx, vy = g.x, g.y, g.vx, g.vy
+    period, dt, top, use_top, use_base = p.period, p.dt, p.top, p.use_top, p.use_base
+    max_step_fraction, predict, inv_band_h = p.max_step_fraction, p.predict, p.inv_band_h
     status = OK
     bad = -1
     top_band = band_range.shape[0] - 1
-    for i in range(g0, g1):
+    for i in range(a0, a1):
         sx = dt * vx[i]
         sy = dt * vy[i]
         xi = x[i] + sx
@@ -192,28 +163,76 @@ def drift_block(x, y, vx, vy, image_x, x_ref, y_ref, radius, g0, g1, period, dt,
                 status = NONFINITE
                 bad = i
             continue
-        lim = max_step_fraction * radius[i]
+        lim = max_step_fraction * g.radius[i]
         if sx * sx + sy * sy > lim * lim and status == OK:
             status = TOO_FAST
             bad = i
         if use_top:
-            ceiling = top - radius[i]
+            ceiling = top - g.radius[i]
             if yi > ceiling:
                 yi = 2.0 * ceiling - yi
                 if vy[i] > 0.0:
                     vy[i] = -vy[i]
                     if predict:  # the damping velocity bounces too (else it IS vy)
-                        vdy[i] = -vdy[i]
+                        g.vdy[i] = -g.vdy[i]
         if use_base and yi < 0.0 and status == OK:
             status = BELOW_BASE
             bad = i
         x[i] = xi
         y[i] = yi
-        dx = xi + image_x[i] * period - x_ref[i]
-        dy = yi - y_ref[i]
-        band = min(max(int(y_ref[i] * inv_band_h), 0), top_band)
+        dx = xi + g.image_x[i] * period - g.x_ref[i]
+        dy = yi - g.y_ref[i]
+        band = min(max(int(g.y_ref[i] * inv_band_h), 0), top_band)
         band_range[band, 0] = min(band_range[band, 0], dx)
         band_range[band, 1] = max(band_range[band, 1], dx)
         band_range[band, 2] = min(band_range[band, 2], dy)
         band_range[band, 3] = max(band_range[band, 3], dy)
     return status, bad
+
+
+@helper
+def kick_drift_block(law, g, p, w, b, finish, start_next, accumulate, do_drift):
+    """Block b of the mobile grains: the kicks (and profile sums), then (do_drift) the drift;
+    its status and first bad grain go to w.block_status[b]."""
+    a0 = b * GRAIN_BLOCK
+    a1 = min(a0 + GRAIN_BLOCK, g.n_mobile)
+    kick_block(law, g, a0, a1, p, finish, start_next, accumulate, w.layer_sums[b])
+    status, bad = OK, -1
+    if do_drift:
+        bands = w.band_parts[b]
+        reset_bands(bands)
+        status, bad = drift_block(g, a0, a1, p, bands)
+    w.block_status[b, 0] = status
+    w.block_status[b, 1] = bad
+
+
+@helper
+def combine_blocks(g, w, do_drift):
+    """After all blocks: the first bad grain (lowest index, as one loop over all grains
+    would find it) into w.diag, and the displacement ranges into w.disp_range; returns the
+    drift status."""
+    if not do_drift:
+        return OK
+    status = OK
+    band_range = w.band_range
+    reset_bands(band_range)
+    for b in range(w.block_status.shape[0]):
+        if status == OK and w.block_status[b, 0] != OK:
+            status = w.block_status[b, 0]
+            w.diag[DIAG_GRAIN] = w.block_status[b, 1]
+        parts = w.band_parts[b]
+        for k in range(band_range.shape[0]):
+            band_range[k, 0] = min(band_range[k, 0], parts[k, 0])
+            band_range[k, 1] = max(band_range[k, 1], parts[k, 1])
+            band_range[k, 2] = min(band_range[k, 2], parts[k, 2])
+            band_range[k, 3] = max(band_range[k, 3], parts[k, 3])
+    rebuild_range(band_range, g.x.size > g.n_mobile, w.disp_range)
+    return status
+
+
+@helper
+def kick_drift(law, g, p, w, finish, start_next, accumulate, do_drift):
+    """`kick_drift_block` over every block on this thread, then `combine_blocks`."""
+    for b in range(w.block_status.shape[0]):
+        kick_drift_block(law, g, p, w, b, finish, start_next, accumulate, do_drift)
+    return combine_blocks(g, w, do_drift)

@@ -16,10 +16,9 @@ stored as (min, max) index.
 
 import math
 
+from sim.kernels import contact
 from sim.kernels._jit import helper, inline, kernel
 from sim.kernels.pairs import min_image, nearest_image
-
-SIGMA_PER_RADIUS = 2.0 * 2.0 ** (-1.0 / 6.0)  # sigma = 2**(-1/6) d = 2**(5/6) R
 
 
 @inline
@@ -43,19 +42,21 @@ def _cell_col(x, cell_w, n_cols):
 
 
 @inline
-def _store_pair(i, j, x, radius, period, n_pairs, pair_i, pair_j, pair_shift, pair_rc2,
-                pair_sig2, pair_frac):
+def _store_pair(law, i, j, g, period, n, pairs):
+    """Pair n = (min, max) of (i, j) with its constants: the periodic shift of its x
+    separation, (R_i + R_j)**2, R_i / (R_i + R_j) and the contact law's own."""
     a = min(i, j)
     b = max(i, j)
-    pair_i[n_pairs] = a
-    pair_j[n_pairs] = b
-    d = x[a] - x[b]
-    pair_shift[n_pairs] = min_image(d, period) - d
-    rc = radius[a] + radius[b]
-    pair_rc2[n_pairs] = rc * rc
-    sig = SIGMA_PER_RADIUS * 0.5 * rc  # (sigma_i + sigma_j) / 2
-    pair_sig2[n_pairs] = sig * sig
-    pair_frac[n_pairs] = radius[a] / rc
+    pairs.i[n] = a
+    pairs.j[n] = b
+    d = g.x[a] - g.x[b]
+    pairs.shift[n] = min_image(d, period) - d
+    rc = g.radius[a] + g.radius[b]
+    pairs.rc2[n] = rc * rc
+    pairs.frac[n] = g.radius[a] / rc
+    c = contact.pair_constants(law, g.radius[a], g.radius[b])
+    for q in range(len(c)):
+        pairs.c[q, n] = c[q]
 
 
 @inline
@@ -66,53 +67,39 @@ def cell_width(period, skin, small_radius):
 
 
 @kernel
-def build_pairs(x, y, image_x, radius, n_mobile, period, skin, small_radius, max_radius,
-                cell_of, cell_start, cell_fill, cell_items, pair_i, pair_j,
-                pair_shift, pair_rc2, pair_sig2, pair_frac):
+def build_pairs(law, g, pairs, cells, p, col_pair):
     """Wrap x into [0, period), rebuild the pair list; returns the number of pairs found.
 
     Two size classes keep the cells small: cells are as wide as the largest listed distance
-    between two grains of radius <= ``small_radius`` (2 R_s + skin). Small grains pair
+    between two grains of radius <= ``p.small_radius`` (2 R_s + skin). Small grains pair
     among themselves through a half stencil (own cell, later items; four forward cells).
     Each big grain (R > R_s, a few percent of the grains) pairs with every small grain and
     with the big grains of higher index through a full stencil wide enough for its reach.
     With D = 2 this visits a third of the candidates of one cell size for all.
 
-    Parameters
-    ----------
-    x, y : (n,) float64
-        Positions. x of the mobile grains is wrapped here (image_x counts the periods), and
-        only here: between builds it stays continuous, so that the stored shifts hold.
-    image_x : (n,) int64
-    radius : (n,) float64
-    n_mobile : int
-        Grains before this index move; the rest are fixed base disks.
-    small_radius, max_radius : float
-        The radius bound of the small class (>= every base disk), and the largest radius.
-    cell_of, cell_items : (n,) int64 scratch
-    cell_start, cell_fill : (max_cells + 1,) int64 scratch; the row count is capped to fit
-    pair_i, pair_j : (cap,) int64
-        Output. When more pairs exist than ``cap``, the count is still returned in full (the
-        caller grows the buffers and calls again) but only ``cap`` are stored.
-    pair_shift, pair_rc2, pair_sig2, pair_frac : (cap,) float64
-        Output, per pair: x_i - x_j + shift is the nearest-image separation; the squared
-        contact distance (R_i + R_j)**2; sigma_ij**2; R_i / (R_i + R_j).
+    x of the mobile grains is wrapped here (g.image_x counts the periods), and only here:
+    between builds it stays continuous, so that the stored shifts hold. ``p.small_radius``
+    bounds the small class (>= every base disk), ``p.max_radius`` is the largest radius.
+    ``cells`` is scratch; its start array (max_cells + 1) caps the row count. When more
+    pairs exist than the arrays hold, the count is still returned in full (the caller grows
+    the buffers and calls again) but only as many are stored. col_pair[c] (n_cols + 1) gets
+    the index of the first pair found from cell column c.
     """
-    n_cols, n_rows, big_span = sort_into_cells(x, y, image_x, radius, n_mobile, period, skin,
-                                               small_radius, max_radius, cell_of, cell_start,
-                                               cell_fill, cell_items)
-    return search_columns(0, n_cols, 0, pair_i.size, x, y, radius, n_mobile, period, skin,
-                          small_radius, n_cols, n_rows, big_span, cell_start, cell_items, pair_i,
-                          pair_j, pair_shift, pair_rc2, pair_sig2, pair_frac)
+    grid = sort_into_cells(g, cells, p)
+    n_cols = grid[0]
+    n = search_columns(law, 0, n_cols, 0, pairs.i.size, g, pairs, cells, p, grid, col_pair)
+    col_pair[n_cols] = n
+    return n
 
 
 @helper
-def sort_into_cells(x, y, image_x, radius, n_mobile, period, skin, small_radius, max_radius,
-                    cell_of, cell_start, cell_fill, cell_items):
-    """Wrap x and sort the grains into cells (cell_start, cell_items); returns the grid
+def sort_into_cells(g, cells, p):
+    """Wrap x and sort the grains into cells (cells.start, cells.items); returns the grid
     (n_cols, n_rows, big_span: the big grains' stencil half-width in cells)."""
+    x, y, image_x = g.x, g.y, g.image_x
+    period = p.period
     n = x.size
-    for i in range(n_mobile):
+    for i in range(g.n_mobile):
         if x[i] >= period or x[i] < 0.0:
             k = int(math.floor(x[i] / period))
             x[i] -= k * period
@@ -120,10 +107,10 @@ def sort_into_cells(x, y, image_x, radius, n_mobile, period, skin, small_radius,
             if x[i] >= period:  # -tiny + period rounds to period
                 x[i] -= period
                 image_x[i] += 1
-    cell_w = cell_width(period, skin, small_radius)
+    cell_w = cell_width(period, p.skin, p.small_radius)
     n_cols = int(round(period / cell_w))
-    big_span = int(math.ceil((2.0 * max_radius + skin) / cell_w))
-    if max_radius <= small_radius:
+    big_span = int(math.ceil((2.0 * p.max_radius + p.skin) / cell_w))
+    if p.max_radius <= p.small_radius:
         big_span = 0
     y_lo = y[0]
     y_hi = y[0]
@@ -132,6 +119,7 @@ def sort_into_cells(x, y, image_x, radius, n_mobile, period, skin, small_radius,
             y_lo = y[i]
         if y[i] > y_hi:
             y_hi = y[i]
+    cell_start, cell_fill, cell_of, cell_items = cells.start, cells.fill, cells.of, cells.items
     max_rows = (cell_start.size - 1) // n_cols
     n_rows = int((y_hi - y_lo) / cell_w) + 1
     if n_rows > max_rows:
@@ -160,17 +148,20 @@ def sort_into_cells(x, y, image_x, radius, n_mobile, period, skin, small_radius,
 
 
 @helper
-def search_columns(col0, col1, out0, out_cap, x, y, radius, n_mobile, period, skin, small_radius,
-                   n_cols, n_rows, big_span, cell_start, cell_items, pair_i, pair_j, pair_shift,
-                   pair_rc2, pair_sig2, pair_frac):
+def search_columns(law, col0, col1, out0, out_cap, g, pairs, cells, p, grid, col_pair):
     """The pairs whose first grain (in visiting order) lies in cell columns col0 <= c < col1,
-    stored from index out0 on, at most out_cap of them; returns how many were found.
+    stored from index out0 on, at most out_cap of them; returns how many were found, and
+    sets col_pair[c] to the index the first pair of column c got (or would have got).
     Reads the cells only, so disjoint column ranges can be searched at once."""
-    cell_w = cell_width(period, skin, small_radius)
+    x, y, radius = g.x, g.y, g.radius
+    n_mobile, period, skin, small_radius = g.n_mobile, p.period, p.skin, p.small_radius
+    n_cols, n_rows, big_span = grid
+    cell_start, cell_items = cells.start, cells.items
     cap = out0 + out_cap
     n_pairs = out0
     # Cells are visited in order, which keeps the j accesses of consecutive pairs close.
     for col in range(col0, col1):
+        col_pair[col] = n_pairs
         for row in range(n_rows):
             cell = col * n_rows + row
             for a in range(cell_start[cell], cell_start[cell + 1]):
@@ -196,9 +187,7 @@ def search_columns(col0, col1, out0, out_cap, x, y, radius, n_mobile, period, sk
                                 cut = ri + radius[j]
                                 if dx * dx + dy * dy < cut * cut:
                                     if n_pairs < cap:
-                                        _store_pair(i, j, x, radius, period, n_pairs, pair_i,
-                                                    pair_j, pair_shift, pair_rc2, pair_sig2,
-                                                    pair_frac)
+                                        _store_pair(law, i, j, g, period, n_pairs, pairs)
                                     n_pairs += 1
                     continue
                 for nb in range(5):  # small grain: half stencil, small partners only
@@ -225,11 +214,9 @@ def search_columns(col0, col1, out0, out_cap, x, y, radius, n_mobile, period, sk
                         cut = ri + radius[j]
                         if dx * dx + dy * dy < cut * cut:
                             if n_pairs < cap:
-                                _store_pair(i, j, x, radius, period, n_pairs, pair_i, pair_j,
-                                            pair_shift, pair_rc2, pair_sig2, pair_frac)
+                                _store_pair(law, i, j, g, period, n_pairs, pairs)
                             n_pairs += 1
     return n_pairs - out0
-
 
 
 @kernel
@@ -250,7 +237,8 @@ def brute_force_pairs(x, y, radius, n_mobile, period, skin):
 
 
 @inline
-def store_reference(x, y, image_x, x_ref, y_ref, n_mobile, period):
-    for i in range(n_mobile):
-        x_ref[i] = x[i] + image_x[i] * period
-        y_ref[i] = y[i]
+def store_reference(g, period):
+    """The positions of this build, from which the displacements are measured."""
+    for i in range(g.n_mobile):
+        g.x_ref[i] = g.x[i] + g.image_x[i] * period
+        g.y_ref[i] = g.y[i]

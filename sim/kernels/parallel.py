@@ -1,227 +1,179 @@
-"""The run loop on several threads: the step of `sim.kernels.advance`, its passes split.
+"""The passes of the step on several threads; the result is that of one thread, bit for bit.
 
-One step is the same kick-drift-kick with the same arithmetic per grain and per pair; what
-changes is who adds what, in which order:
+- Pair-list build: the cell columns are cut into ``threads`` slabs holding equal numbers of
+  grains; each slab is searched on its own thread into its own region of the pair arrays,
+  and the regions are closed up in slab order, which gives exactly the serial list (the
+  serial build visits the columns in the same order). Slab t's pairs are then
+  split.chunk[t] <= k < split.chunk[t + 1].
+- Forces: each thread adds its slab's pairs into the one set of force arrays. A grain
+  touched by pairs of two slabs would be written by two threads: `classify` flags such
+  grains (exactly, from the pairs near the slab boundaries), their terms are set aside by
+  the threads and added after them in list order (`sim.kernels.forces`). Every grain's
+  forces are thus summed in the serial order; no per-thread copies, one parallel region.
+- Kicks and drift: the fixed blocks of `sim.kernels.integrate` shared out; each keeps its
+  own profile sums and displacement ranges, so nothing depends on which thread ran it.
 
-- grains are split into ``n_blocks`` contiguous blocks: the closing kick, the opening kick
-  and the drift of a block run on one thread, sub-block by sub-block (each block keeps its
-  own layer-profile sums and displacement bands, combined afterwards in block order);
-- pairs are split by the cell column of their first grain into ``n_slabs`` slabs of
-  columns (a multiple of 3, each slab at least as wide as the pair stencil reaches, so a
-  slab's pairs only touch grains of its own and its two neighbouring slabs). The slabs are
-  processed in three phases, slabs 0, 3, 6, ... then 1, 4, 7, ... then 2, 5, 8, ...: within
-  a phase no two slabs write the same grain, so every thread adds straight into the one
-  force array, with no per-thread copies to sum afterwards. The pair list is slab-ordered
-  for free: the parallel rebuild searches slab by slab (`build_pairs_parallel`).
-
-The result depends on the slab and block counts (the summation order of a grain's forces),
-not on the machine, the thread count or the scheduling: the same scene repeats bit for bit
-on any number of cores. The engine uses the serial `sim.kernels.advance` for one thread.
+A step is two parallel regions (forces; kicks and drift), a rebuild one more. Threads never
+change the trajectory, the profiles or the failure reports, and the engine uses the same
+skeleton (`sim.kernels.advance`) with these passes.
 """
 
 import numpy as np
 from numba import prange
 
-from sim.kernels._jit import kernel, parallel_kernel
-from sim.kernels.forces import frictional_forces, frictionless_forces
-from sim.kernels.integrate import (N_LAYER_SUMS, drift_block, kick_frictional, kick_frictionless,
-                                   rebuild_range, reset_bands)
-from sim.kernels.advance import deep_overlap, finish_rebuild, stopped, zero_base_forces
+from sim.kernels._jit import helper, parallel_kernel
+from sim.kernels.layout import BLOCK
+from sim.kernels.forces import add_deferred, pair_forces
+from sim.kernels.integrate import combine_blocks, kick_drift_block
 from sim.kernels.neighbors import search_columns, sort_into_cells
-from sim.kernels.status import DIAG_GRAIN, DIAG_STATUS, OK, PAIR_OVERFLOW
 
-# Grains per sub-block: kick and drift one sub-block after the other, so that the drift
-# finds the grains in cache (the two stay separate loops: the drift's rare branches slow
-# a fused loop down, see sim.kernels.integrate).
-SUB_BLOCK = 2048
+
+@helper
+def balance_slabs(cells, grid, col):
+    """Cut the n_cols cell columns into col.size - 1 slabs of (nearly) equal grain counts:
+    col[t] is the first column of slab t."""
+    n_cols, n_rows = grid[0], grid[1]
+    threads = col.size - 1
+    total = cells.start[n_cols * n_rows]
+    c = 0
+    col[0] = 0
+    for t in range(1, threads):
+        while c < n_cols and cells.start[c * n_rows] * threads < t * total:
+            c += 1
+        col[t] = c
+    col[threads] = n_cols
 
 
 @parallel_kernel
-def build_pairs_parallel(x, y, image_x, radius, n_mobile, period, skin, small_radius, max_radius,
-                         cell_of, cell_start, cell_fill, cell_items, pair_i, pair_j, pair_shift,
-                         pair_rc2, pair_sig2, pair_frac, slab_start):
-    """`sim.kernels.neighbors.build_pairs` with the search split into n_slabs =
-    slab_start.size - 1 slabs of cell columns: slab p fills its own region of the pair
-    arrays, then the regions are closed up in slab order, which gives exactly the serial
-    list; slab p's pairs are then slab_start[p] <= k < slab_start[p + 1]. Returns the pair
-    count, or (when a region overflowed) a capacity that fits: more than pair_i.size."""
-    n_cols, n_rows, big_span = sort_into_cells(x, y, image_x, radius, n_mobile, period, skin,
-                                               small_radius, max_radius, cell_of, cell_start,
-                                               cell_fill, cell_items)
-    n_slabs = slab_start.size - 1
-    region = pair_i.size // n_slabs
-    for p in prange(n_slabs):  # slab_start[p + 1] holds slab p's count for now
-        slab_start[p + 1] = search_columns(p * n_cols // n_slabs, (p + 1) * n_cols // n_slabs,
-                                           p * region, region, x, y, radius, n_mobile, period,
-                                           skin, small_radius, n_cols, n_rows, big_span,
-                                           cell_start, cell_items, pair_i, pair_j, pair_shift,
-                                           pair_rc2, pair_sig2, pair_frac)
+def build_pairs_parallel(law, g, pairs, cells, split, p):
+    """`sim.kernels.neighbors.build_pairs` with the search split into slabs (module
+    docstring), then `classify`. Returns the pair count, or (when a region overflowed) a
+    capacity that fits: more than pairs.i.size. When the deferred pairs do not fit in
+    split.defer, split.defer_base[threads] says how many slots are needed."""
+    grid = sort_into_cells(g, cells, p)
+    n_cols = grid[0]
+    balance_slabs(cells, grid, split.col)
+    # (inside prange, only local names are written: a store through a namedtuple field
+    # there is lost in Numba's parallel lowering)
+    threads = split.threads
+    col, col_pair, chunk = split.col, split.col_pair, split.chunk
+    region = pairs.i.size // threads
+    for t in prange(threads):  # chunk[t + 1] holds slab t's count for now
+        chunk[t + 1] = search_columns(law, col[t], col[t + 1], t * region, region, g, pairs,
+                                      cells, p, grid, col_pair)
     worst = 0
-    for p in range(n_slabs):
-        worst = max(worst, slab_start[p + 1])
+    for t in range(threads):
+        worst = max(worst, chunk[t + 1])
     if worst > region:
-        return max(worst * n_slabs, pair_i.size + 1)
-    slab_start[0] = 0
-    for p in range(n_slabs):  # close up, moving down: never overwrites a later region
-        src = p * region
-        dst = slab_start[p]
-        count = slab_start[p + 1]
+        return max(worst * threads, pairs.i.size + 1)
+    chunk[0] = 0
+    for t in range(threads):  # close up, moving down: never overwrites a later region
+        src = t * region
+        dst = chunk[t]
+        count = chunk[t + 1]
         if dst != src:
             for k in range(count):
-                pair_i[dst + k] = pair_i[src + k]
-                pair_j[dst + k] = pair_j[src + k]
-                pair_shift[dst + k] = pair_shift[src + k]
-                pair_rc2[dst + k] = pair_rc2[src + k]
-                pair_sig2[dst + k] = pair_sig2[src + k]
-                pair_frac[dst + k] = pair_frac[src + k]
-        slab_start[p + 1] = dst + count
-    return slab_start[n_slabs]
+                pairs.i[dst + k] = pairs.i[src + k]
+                pairs.j[dst + k] = pairs.j[src + k]
+                pairs.shift[dst + k] = pairs.shift[src + k]
+                pairs.rc2[dst + k] = pairs.rc2[src + k]
+                pairs.frac[dst + k] = pairs.frac[src + k]
+                for q in range(pairs.c.shape[0]):
+                    pairs.c[q, dst + k] = pairs.c[q, src + k]
+            for c in range(col[t], col[t + 1]):
+                col_pair[c] += dst - src
+        chunk[t + 1] = dst + count
+    n = chunk[threads]
+    col_pair[n_cols] = n
+    classify(pairs, split, grid, n)
+    return n
+
+
+@helper
+def classify(pairs, split, grid, n_pairs):
+    """Flag the grains that pairs of two slabs touch (bit 0: grain i of the pair, bit 1:
+    grain j) and give each flagged pair a slot, in list order (split.defer_pair; slab t's
+    slots start at split.defer_base[t]).
+
+    A grain in cell column c is touched only by pairs found from columns c - S .. c + S
+    (S: the stencil's reach in columns), so only grains within S columns of a slab boundary
+    C can be touched from both sides, and all their pairs are found from the 4 S columns
+    C - 2 S .. C + 2 S - 1. Those pairs are scanned, each marking its grains with its slab;
+    a grain with two marks is flagged. Grains in the scanned pairs but farther from the
+    boundary have one mark (all their pairs are in one slab): exact, at a cost that does not
+    grow with the chute.
+    """
+    n_cols, big_span = grid[0], grid[2]
+    threads = split.threads
+    col, col_pair, flags, mask = split.col, split.col_pair, split.flags, split.mask
+    chunk, block_flags = split.chunk, split.block_flags
+    for k in range(n_pairs):
+        flags[k] = 0
+    for b in range(min(n_pairs // BLOCK + threads + 1, block_flags.size)):
+        block_flags[b] = 0
+    reach = max(big_span, 1)
+    scan = np.zeros(n_cols, np.bool_)
+    slab_of = np.empty(n_cols, np.int64)
+    for t in range(threads):
+        for c in range(col[t], col[t + 1]):
+            slab_of[c] = t
+        if threads > 1:
+            for d in range(-2 * reach, 2 * reach):
+                scan[(col[t] + d) % n_cols] = True
+    for c in range(n_cols):  # clear the marks of every grain about to be marked
+        if scan[c]:
+            for k in range(col_pair[c], col_pair[c + 1]):
+                mask[pairs.i[k]] = 0
+                mask[pairs.j[k]] = 0
+    for c in range(n_cols):
+        if scan[c]:
+            bit = np.uint64(1) << np.uint64(slab_of[c])
+            for k in range(col_pair[c], col_pair[c + 1]):
+                mask[pairs.i[k]] |= bit
+                mask[pairs.j[k]] |= bit
+    cap = split.defer_pair.size
+    slot = 0
+    t_next = 0
+    for c in range(n_cols):  # column order is list order: slots in list order
+        while t_next < threads and col[t_next] <= c:
+            split.defer_base[t_next] = slot
+            t_next += 1
+        if not scan[c]:
+            continue
+        t = slab_of[c]
+        for k in range(col_pair[c], col_pair[c + 1]):
+            mi = mask[pairs.i[k]]
+            mj = mask[pairs.j[k]]
+            f = (1 if mi & (mi - np.uint64(1)) else 0) | (2 if mj & (mj - np.uint64(1)) else 0)
+            if f:
+                flags[k] = f
+                block_flags[chunk[t] // BLOCK + t + (k - chunk[t]) // BLOCK] = 1
+                if slot < cap:
+                    split.defer_pair[slot] = k
+                slot += 1
+    while t_next <= threads:
+        split.defer_base[t_next] = slot
+        t_next += 1
 
 
 @parallel_kernel
-def _forces(x, y, vdx, vdy, wd, pair_i, pair_j, slab_start, pair_shift, pair_rc2, pair_sig2,
-            pair_frac, gamma_n, gamma_s, mu, deep2, fx, fy, torque, rotating, deep_out):
-    """Contact forces slab by slab in three phases (module docstring); returns the last
-    pair overlapping beyond the bound, or -1."""
-    n_slabs = slab_start.size - 1
-    per_phase = n_slabs // 3
-    for phase in range(3):
-        for q in prange(per_phase):
-            p = 3 * q + phase
-            k0 = slab_start[p]
-            k1 = slab_start[p + 1]
-            if rotating:
-                deep_out[p] = frictional_forces(x, y, vdx, vdy, wd, pair_i, pair_j, k0, k1,
-                                                pair_shift, pair_rc2, pair_sig2, pair_frac,
-                                                gamma_n, gamma_s, mu, deep2, fx, fy, torque)
-            else:
-                deep_out[p] = frictionless_forces(x, y, vdx, vdy, pair_i, pair_j, k0, k1,
-                                                  pair_shift, pair_rc2, pair_sig2, gamma_n,
-                                                  deep2, fx, fy)
+def forces_parallel(law, g, pairs, split, deep2):
+    """The forces of each slab on its own thread, then the set-aside terms; returns the
+    last pair closer than sqrt(deep2) r_c, or -1."""
+    deep_out, chunk, bufs, defer_base = split.deep, split.chunk, split.bufs, split.defer_base
+    for t in prange(split.threads):
+        deep_out[t] = pair_forces(law, g, pairs, split, t, chunk[t], chunk[t + 1], deep2,
+                                  bufs[t], defer_base[t])
+    add_deferred(law, g, pairs, split)
     deep = -1
-    for p in range(n_slabs):
-        deep = max(deep, deep_out[p])
+    for t in range(split.threads):
+        deep = max(deep, deep_out[t])
     return deep
 
 
 @parallel_kernel
-def _kick_drift(vx, vy, omega, fx, fy, torque, inv_mass, inv_inertia, n_mobile, gx, gy, half_dt,
-                finish, start_next, accumulate, y, grain_area, is_large, inv_layer_width,
-                n_layers, layer_parts, layer_sums, predict, vdx, vdy, wd, rotating, do_drift,
-                x, image_x, x_ref, y_ref, radius, period, dt, top, use_top, use_base,
-                max_step_fraction, has_fixed, disp_range, diag, block_status, band_parts,
-                band_range, inv_band_h):
-    """The fused kick pass of `sim.kernels.integrate` and (do_drift) the drift, one block
-    of grains a thread; then the blocks' layer sums, statuses and displacement bands are
-    combined in block order (the first bad grain is the lowest index, as in the serial
-    drift). Returns the drift status."""
-    n_blocks = block_status.shape[0]
-    for b in prange(n_blocks):
-        g0 = b * n_mobile // n_blocks
-        g1 = (b + 1) * n_mobile // n_blocks
-        status, bad = OK, -1
-        if do_drift:
-            reset_bands(band_parts[b])
-        for a0 in range(g0, g1, SUB_BLOCK):
-            a1 = min(a0 + SUB_BLOCK, g1)
-            if rotating:
-                kick_frictional(vx, vy, omega, fx, fy, torque, inv_mass, inv_inertia, a0, a1, gx,
-                                gy, half_dt, finish, start_next, accumulate, y, grain_area,
-                                is_large, inv_layer_width, n_layers, layer_parts[b], predict,
-                                vdx, vdy, wd)
-            else:
-                kick_frictionless(vx, vy, fx, fy, inv_mass, a0, a1, gx, gy, half_dt, finish,
-                                  start_next, accumulate, y, grain_area, is_large,
-                                  inv_layer_width, n_layers, layer_parts[b], predict, vdx, vdy)
-            if do_drift:
-                st, bad_a = drift_block(x, y, vx, vy, image_x, x_ref, y_ref, radius, a0, a1,
-                                        period, dt, top, use_top, use_base, max_step_fraction,
-                                        predict, vdy, band_parts[b], inv_band_h)
-                if status == OK and st != OK:
-                    status, bad = st, bad_a
-        block_status[b, 0] = status
-        block_status[b, 1] = bad
-    if accumulate:
-        for b in range(n_blocks):
-            for layer in range(n_layers):
-                for q in range(N_LAYER_SUMS):
-                    layer_sums[layer, q] += layer_parts[b, layer, q]
-                    layer_parts[b, layer, q] = 0.0
-    if not do_drift:
-        return OK
-    status = OK
-    reset_bands(band_range)
-    for b in range(n_blocks):
-        if status == OK and block_status[b, 0] != OK:
-            status = block_status[b, 0]
-            diag[1] = block_status[b, 1]
-        for k in range(band_range.shape[0]):
-            band_range[k, 0] = min(band_range[k, 0], band_parts[b, k, 0])
-            band_range[k, 1] = max(band_range[k, 1], band_parts[b, k, 1])
-            band_range[k, 2] = min(band_range[k, 2], band_parts[b, k, 2])
-            band_range[k, 3] = max(band_range[k, 3], band_parts[b, k, 3])
-    rebuild_range(band_range, has_fixed, disp_range)
-    return status
-
-
-@kernel
-def advance_parallel(
-        x, y, vx, vy, omega, vdx, vdy, wd, fx, fy, torque, image_x, x_ref, y_ref, radius,
-        inv_mass, inv_inertia, is_large, grain_area, n_mobile, predict, rotating, pair_i, pair_j,
-        pair_shift, pair_rc2, pair_sig2, pair_frac, n_pairs_io, cell_of, cell_start, cell_fill,
-        cell_items, disp_range, band_range, inv_band_h, period, top, use_top, use_base, gamma_n,
-        gamma_s, mu, gx, gy, dt, skin, small_radius, max_radius, max_step_fraction, deep2,
-        layer_width, n_layers, profile_stride, step0, layer_sums, layer_parts, block_status,
-        band_parts, slab_start, deep_out, n_profile_steps, n_steps, resume, diag):
-    """`sim.kernels.advance.advance_frictional` / `_frictionless` (``rotating``) on
-    threads; the same arguments and returns plus the work arrays of the passes above.
-    Without rotation omega, wd, torque and inv_inertia are unused placeholders."""
-    if n_steps <= 0:
-        return OK, 0
-    half_dt = 0.5 * dt
-    inv_layer_width = 1.0 / layer_width
-    limit2 = 0.25 * skin * skin
-    has_fixed = x.size > n_mobile
-    n_pairs = n_pairs_io[0]
-    diag[DIAG_GRAIN] = -1
-    if not resume:  # open the first step
-        st = _kick_drift(vx, vy, omega, fx, fy, torque, inv_mass, inv_inertia, n_mobile, gx, gy,
-                         half_dt, False, True, False, y, grain_area, is_large, inv_layer_width,
-                         n_layers, layer_parts, layer_sums, predict, vdx, vdy, wd, rotating,
-                         True, x, image_x, x_ref, y_ref, radius, period, dt, top, use_top,
-                         use_base, max_step_fraction, has_fixed, disp_range, diag, block_status,
-                         band_parts, band_range, inv_band_h)
-        if st != OK:  # n_pairs_io keeps its value
-            return stopped(diag, st, step0, n_pairs_io, n_pairs), 0
-    for s in range(n_steps):
-        if resume and s == 0 or disp_range[0] ** 2 + disp_range[1] ** 2 > limit2:
-            n_pairs = build_pairs_parallel(x, y, image_x, radius, n_mobile, period, skin,
-                                           small_radius, max_radius, cell_of, cell_start,
-                                           cell_fill, cell_items, pair_i, pair_j, pair_shift,
-                                           pair_rc2, pair_sig2, pair_frac, slab_start)
-            if finish_rebuild(n_pairs, pair_i, x, y, image_x, x_ref, y_ref, n_mobile, period,
-                              disp_range, diag, step0 + s, n_pairs_io):
-                return PAIR_OVERFLOW, s
-        zero_base_forces(fx, fy, torque, n_mobile, rotating)
-        deep = _forces(x, y, vdx, vdy, wd, pair_i, pair_j, slab_start, pair_shift, pair_rc2,
-                       pair_sig2, pair_frac, gamma_n, gamma_s, mu, deep2, fx, fy, torque,
-                       rotating, deep_out)
-        if deep >= 0:
-            return deep_overlap(diag, pair_i, pair_j, deep, step0 + s, n_pairs_io, n_pairs), s
-        accumulate = n_layers > 0 and (step0 + s + 1) % profile_stride == 0
-        more = s + 1 < n_steps
-        st = _kick_drift(vx, vy, omega, fx, fy, torque, inv_mass, inv_inertia, n_mobile, gx, gy,
-                         half_dt, True, more, accumulate, y, grain_area, is_large,
-                         inv_layer_width, n_layers, layer_parts, layer_sums, predict, vdx, vdy,
-                         wd, rotating, more, x, image_x, x_ref, y_ref, radius, period, dt, top,
-                         use_top, use_base, max_step_fraction, has_fixed, disp_range, diag,
-                         block_status, band_parts, band_range, inv_band_h)
-        if accumulate:
-            n_profile_steps[0] += 1
-        if not more:
-            break
-        if st != OK:
-            return stopped(diag, st, step0 + s + 1, n_pairs_io, n_pairs), s + 1
-    n_pairs_io[0] = n_pairs
-    diag[DIAG_STATUS] = OK
-    return OK, n_steps
+def kick_drift_parallel(law, g, p, w, finish, start_next, accumulate, do_drift):
+    """`sim.kernels.integrate.kick_drift` with the blocks shared out among the threads."""
+    for b in prange(w.block_status.shape[0]):
+        kick_drift_block(law, g, p, w, b, finish, start_next, accumulate, do_drift)
+    return combine_blocks(g, w, do_drift)

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import kernel_structs as ks
 import numpy as np
 import pytest
 from sim_scenes import small_scene_data
 
 from sim.config import scene_from_dict
 from sim.engine import Engine
+from sim.kernels.contact_lj import LJFrictional
 from sim.kernels.neighbors import brute_force_pairs, build_pairs
 
 
@@ -164,26 +166,26 @@ def test_build_pairs_on_random_points_with_many_sizes(small_radius):
     n_mobile = 350  # the last 50 act as fixed disks: their mutual pairs are not listed
     skin = 0.25
     cap = 20000
-    pi, pj = np.zeros(cap, np.int64), np.zeros(cap, np.int64)
-    scratch = [np.zeros(n, np.int64), np.zeros(2000, np.int64), np.zeros(2000, np.int64),
-               np.zeros(n, np.int64)]
     x_given = x.copy()
     x[:10] += period * np.arange(-5, 5)  # unwrapped positions: the build wraps them
     image = np.zeros(n, np.int64)
-    consts = [np.zeros(cap) for _ in range(4)]
-    got = build_pairs(x, y, image, radius, n_mobile, period, skin, small_radius, radius.max(),
-                      scratch[0],
-                      scratch[1], scratch[2], scratch[3], pi, pj, *consts)
+    found = ks.pairs(cap, index=np.int64)
+    col_pair = np.zeros(2000, np.int64)
+    got = build_pairs(LJFrictional(100.0, 100.0, 0.5), ks.grains(x, y, radius, n_mobile, image_x=image),
+                      found, ks.cells(n, 1999), ks.params(period, skin, small_radius, radius.max()),
+                      col_pair)
     np.testing.assert_allclose(x + image * period, x_given + (x_given * 0 + period)
                                * np.r_[np.arange(-5, 5), np.zeros(n - 10)], rtol=1e-13)
     assert np.all((x >= 0) & (x < period))
     x = x_given
     want = set(brute_force_pairs(x, y, radius, n_mobile, period, skin))
     assert got == len(want)
-    assert _as_set(pi, pj, got) == want
-    # the per-pair constants of the force loop
-    shift, rc2, sig2, frac = (c[:got] for c in consts)
-    a, b = pi[:got], pj[:got]
+    assert _as_set(found.i, found.j, got) == want
+    # the per-pair constants of the force loop, and where each cell column's pairs start
+    shift, rc2, sig2, frac = found.shift[:got], found.rc2[:got], found.c[0, :got], found.frac[:got]
+    a, b = found.i[:got], found.j[:got]
+    n_cols = int(round(period / (period / max(int(period / (2 * small_radius + skin)), 1))))
+    assert col_pair[0] == 0 and col_pair[n_cols] == got and np.all(np.diff(col_pair[:n_cols + 1]) >= 0)
     dx = x[a] - x[b] + shift
     np.testing.assert_allclose(dx, dx - period * np.round(dx / period), atol=1e-12)
     assert np.all(np.abs(dx) <= period / 2)

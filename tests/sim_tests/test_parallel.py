@@ -1,9 +1,9 @@
 """The multi-threaded kernel (parallel.threads > 1, sim.kernels.parallel).
 
-It must follow the serial kernel (only the summation order of a grain's forces differs),
-give the same bits whatever the number of threads that actually run it (the result depends
-on the number of parts only), resume from a checkpoint bit for bit, and stop on the same
-failures with the same messages.
+It must give the serial kernel's result bit for bit (every grain's forces are summed in
+the serial order; the profile sums are kept per fixed block of grains), whatever the number
+of parts and of threads that actually run it, resume from a checkpoint bit for bit, and
+stop on the same failures with the same messages.
 """
 
 from __future__ import annotations
@@ -37,24 +37,27 @@ def _fields(eng: Engine):
 
 
 @pytest.mark.parametrize("sections", [{}, {"contact": {"rotation": False}},
-                                      {"protocol": {"damping_velocity": "predicted"}}],
-                         ids=["rotation", "no-rotation", "predicted"])
-def test_two_parts_follow_the_serial_kernel(sections):
+                                      {"protocol": {"damping_velocity": "predicted"}},
+                                      {"grains": {"n_small": 1400, "n_large": 14},
+                                       "chute": {"length": 60.0, "height": 70.0}}],
+                         ids=["rotation", "no-rotation", "predicted", "several-blocks"])
+def test_two_parts_give_the_serial_result_bit_for_bit(sections):
     serial, par = _flow(_engine(1, **sections)), _flow(_engine(2, **sections))
     assert par.parallel and not serial.parallel
     for name in _fields(serial):
-        got, want = (e.in_grain_order(getattr(e.state, name)) for e in (par, serial))
-        np.testing.assert_allclose(got, want, rtol=0, atol=1e-8, err_msg=name)
-    # not vacuous: the parallel run did move and rebuild
+        np.testing.assert_array_equal(getattr(par.state, name), getattr(serial.state, name),
+                                      err_msg=name)
+    # not vacuous: the parallel run did move and rebuild, and set grains' terms aside
     assert par.rebuilds > 5 and np.abs(par.state.vx).max() > 0.1
+    assert par._defer_base[-1] > 0
     got, want = par.take_profiles(), serial.take_profiles()
     assert got["profile_steps"] == want["profile_steps"] > 0
     for name in ("vx_layer", "count_layer", "count_large_layer", "area_fraction_layer"):
-        np.testing.assert_allclose(got[name], want[name], rtol=0, atol=1e-8, err_msg=name)
+        np.testing.assert_array_equal(got[name], want[name], err_msg=name)
     assert par.rebuilds == serial.rebuilds
 
 
-def test_result_depends_on_the_scene_not_on_the_threads(monkeypatch):
+def test_result_does_not_depend_on_the_threads_that_run_it(monkeypatch):
     """parallel.threads = 3 run on two threads and on one thread: the same bits."""
     two = _flow(_engine(3))
     monkeypatch.setattr(sim.engine.numba.config, "NUMBA_NUM_THREADS", 1)
@@ -99,60 +102,48 @@ def test_threads_is_validated():
         scene_from_dict(merge(small_scene_data(), {"parallel": {"threads": 0}}))
 
 
-@pytest.mark.parametrize("n_slabs", [3, 6, 9])
-def test_parallel_build_gives_the_serial_pair_list(n_slabs):
-    from sim.kernels.neighbors import build_pairs
-    from sim.kernels.parallel import build_pairs_parallel
+@pytest.mark.parametrize("threads", [2, 3, 7])
+def test_parallel_build_gives_the_serial_pair_list(threads):
     eng = _flow(_engine(1, grains={"n_large": 12}), flow=300)
-    s = eng.state
-    geometry = (s.radius, s.n_mobile, eng.scene.chute.length, eng.scene.neighbor.skin,
-                eng.small_radius, eng.max_radius)
-
-    def cells():
-        return eng._cell_of.copy(), eng._cell_start.copy(), eng._cell_fill.copy(), eng._cell_items.copy()
-
-    def run(builder, cap, *extra):
-        arrays = [np.zeros(cap, np.uint32), np.zeros(cap, np.uint32)] + [np.zeros(cap) for _ in range(4)]
-        x, image = s.x.copy(), s.image_x.copy()
-        n = builder(x, s.y, image, *geometry, *cells(), *arrays, *extra)
-        return n, arrays
-    n_ser, ser = run(build_pairs, eng._pair_i.size)
-    slabs = np.zeros(n_slabs + 1, np.int64)
-    n_par, par = run(build_pairs_parallel, eng._pair_i.size, slabs)
-    assert n_par == n_ser > 100
-    for a, b in zip(ser, par):
-        np.testing.assert_array_equal(a[:n_ser], b[:n_ser])
-    assert slabs[0] == 0 and slabs[-1] == n_ser and np.all(np.diff(slabs) > 0)
-    # too small a capacity: the count returned asks for more, enough for every region
-    n_small, _ = run(build_pairs_parallel, n_ser // 2, np.zeros(n_slabs + 1, np.int64))
-    assert n_small > n_ser // 2
-    n_fit, fit = run(build_pairs_parallel, int(n_small * 1.5) + 64, np.zeros(n_slabs + 1, np.int64))
-    assert n_fit == n_ser
-    np.testing.assert_array_equal(fit[1][:n_ser], ser[1][:n_ser])
+    par = _flow(_engine(threads, grains={"n_large": 12}), flow=300)  # the same state
+    np.testing.assert_array_equal(par.state.x, eng.state.x)
+    eng._rebuild()
+    par._rebuild()
+    n = int(eng._n_pairs[0])
+    assert int(par._n_pairs[0]) == n > 100
+    for a, b in zip(eng._pair_arrays, par._pair_arrays):
+        np.testing.assert_array_equal(a[:n], b[:n])
+    slabs = par._slab_pair
+    assert slabs[0] == 0 and slabs[-1] == n and np.all(np.diff(slabs) > 0)
+    # the slabs hold (nearly) equal numbers of grains: the threads' shares of the list
+    assert np.diff(slabs).min() > 0.5 * n / threads
 
 
 @pytest.mark.parametrize("threads,sections", [
     (2, {}), (3, {"grains": {"n_large": 20, "d_large": 3.0}, "chute": {"height": 80.0}}),
     (4, {"chute": {"length": 40.0}, "grains": {"n_small": 400}}),
-    (8, {})])  # 15 cell columns: 24 slabs would be too narrow, the engine takes 6
-def test_slabs_of_one_phase_never_share_a_grain(threads, sections):
-    """The invariant that makes the parallel force loop race-free: within each of the
-    three phases, the slabs' pairs touch disjoint sets of grains (periodic wrap and big
-    grains' wide stencil included)."""
+    (8, {})])  # 15 cell columns: some slabs are narrower than the stencil
+def test_grains_shared_by_two_slabs_are_exactly_the_flagged_ones(threads, sections):
+    """What makes the threaded force loop race-free and serial-ordered: a pair's grain is
+    flagged (its terms added after the threads, in list order) exactly when pairs of two
+    slabs touch it (periodic wrap and big grains' wide stencil included), and the flagged
+    pairs have their slots in list order."""
     eng = _flow(_engine(threads, **sections), flow=200)
     assert eng.parallel
-    slabs, n = eng._slab_start, int(eng._n_pairs[0])
-    assert slabs[-1] == n
-    n_slabs = slabs.size - 1
-    assert n_slabs % 3 == 0 and 3 <= n_slabs <= 3 * threads
-    if threads == 8:
-        assert n_slabs == 6
-    touched = [set(eng._pair_i[slabs[p]:slabs[p + 1]]) | set(eng._pair_j[slabs[p]:slabs[p + 1]])
-               for p in range(n_slabs)]
-    for phase in range(3):
-        seen: set = set()
-        for p in range(phase, n_slabs, 3):
-            assert not (seen & touched[p]), f"slab {p} shares grains with its phase"
-            seen |= touched[p]
-    # and the slabs of neighbouring phases do share grains: the phases are needed
-    assert touched[0] & touched[1]
+    slabs, n = eng._slab_pair, int(eng._n_pairs[0])
+    assert slabs[-1] == n and slabs.size == threads + 1
+    pi, pj = eng._pair_i[:n].astype(np.int64), eng._pair_j[:n].astype(np.int64)
+    slab = np.searchsorted(slabs, np.arange(n), side="right") - 1
+    touching = {}
+    for k in range(n):
+        for g in (pi[k], pj[k]):
+            touching.setdefault(g, set()).add(slab[k])
+    shared = {g for g, t in touching.items() if len(t) > 1}
+    flags = eng._pair_flags[:n]
+    np.testing.assert_array_equal(flags & 1 > 0, np.isin(pi, list(shared)))
+    np.testing.assert_array_equal(flags & 2 > 0, np.isin(pj, list(shared)))
+    assert shared, "no grain is shared: the test did not test anything"
+    n_slots = int(eng._defer_base[-1])
+    np.testing.assert_array_equal(eng._defer_pair[:n_slots], np.flatnonzero(flags))
+    np.testing.assert_array_equal(eng._defer_base[:-1], np.searchsorted(np.flatnonzero(flags),
+                                                                         slabs[:-1]))

@@ -1,0 +1,106 @@
+"""The contact laws, and the calls through which the force loop uses whichever law a scene
+has: a law is chosen by the type of its parameter namedtuple, at compile time.
+
+A law lives in one module (`sim.kernels.contact_lj` is the LJ law of MODEL.md) that gives,
+for each variant (with or without the transverse force): its parameter namedtuple, a
+``VARIANTS`` entry with ``rotates`` (does it apply torques), ``n_out`` (rows of force terms
+a pair leaves in the block buffer), ``block`` (the law over a block of pairs), ``add_i``,
+``add_j`` (add a pair's terms to its grains); and, for the whole law, ``N_CONSTANTS`` and
+``pair_constants`` (what the pair-list build stores per pair), ``parameters`` (from the
+scene's [contact] section) and ``contact_stiffness`` (for the dt limit). Adding a law is that
+module, its line in ``LAWS`` below, and its scene key in `sim.config`.
+"""
+
+from numba.extending import overload
+
+from sim.kernels import contact_lj
+
+LAWS = {"lj": contact_lj}
+
+_VARIANTS = {cls: (module, variant) for module in LAWS.values()
+             for cls, variant in module.VARIANTS.items()}
+
+
+def law_module(law_type):
+    """The module and variant record of a law parameter type (a Numba namedtuple type)."""
+    return _VARIANTS[law_type.instance_class]
+
+
+def block(law, g, pairs, b0, m, deep2, buf):
+    """The law over pairs b0 <= k < b0 + m, terms into buf; the last deep pair or -1."""
+
+
+def add_i(law, g, src, t, stride, i):
+    """Add pair column t of src (rows `stride` apart) to its first grain, i."""
+
+
+def add_j(law, g, src, t, stride, j):
+    """... and to its second grain, j."""
+
+
+def rotates(law):
+    """Whether the law applies torques (compile-time constant)."""
+
+
+def pair_constants(law, r_i, r_j):
+    """The law's per-pair constants for radii r_i, r_j (a tuple of N_CONSTANTS floats)."""
+
+
+def n_out(law):
+    """Rows of force terms per pair in the block buffer (compile-time constant)."""
+
+
+# Not inlined by Numba: the block pass must stay a function of its own, whose arguments
+# carry the noalias attribute (LLVM inlines it afterwards, keeping that knowledge).
+@overload(block)
+def _block(law, g, pairs, b0, m, deep2, buf):
+    fn = law_module(law)[1].block
+    return lambda law, g, pairs, b0, m, deep2, buf: fn(law, g, pairs, b0, m, deep2, buf)
+
+
+@overload(add_i, inline="always")
+def _add_i(law, g, src, t, stride, i):
+    fn = law_module(law)[1].add_i
+    return lambda law, g, src, t, stride, i: fn(g, src, t, stride, i)
+
+
+@overload(add_j, inline="always")
+def _add_j(law, g, src, t, stride, j):
+    fn = law_module(law)[1].add_j
+    return lambda law, g, src, t, stride, j: fn(g, src, t, stride, j)
+
+
+@overload(rotates, inline="always")
+def _rotates(law):
+    value = law_module(law)[1].rotates
+    return lambda law: value
+
+
+@overload(n_out, inline="always")
+def _n_out(law):
+    value = law_module(law)[1].n_out
+    return lambda law: value
+
+
+@overload(pair_constants, inline="always")
+def _pair_constants(law, r_i, r_j):
+    fn = law_module(law)[0].pair_constants
+    return lambda law, r_i, r_j: fn(r_i, r_j)
+
+
+def variant(params):
+    """The variant record of a law's parameter namedtuple (from Python)."""
+    return _VARIANTS[type(params)][1]
+
+
+def parameters(name, contact, rotating):
+    """The parameter namedtuple of law ``name`` for a scene's [contact] section."""
+    return LAWS[name].parameters(contact, rotating)
+
+
+def n_constants(name):
+    return LAWS[name].N_CONSTANTS
+
+
+def contact_stiffness(name, d_i, d_j):
+    return LAWS[name].contact_stiffness(d_i, d_j)

@@ -1,0 +1,73 @@
+"""The values the kernels take: a few typed structures instead of long argument lists.
+
+Each is a namedtuple (Numba types it field by field, so a kernel reads ``g.x`` at no cost and
+a misplaced array is a missing or misnamed field, not a silent swap of two positional
+arguments). A kernel's signature says what it touches: ``Grains`` (per-grain state),
+``Pairs`` (the pair list and its per-pair constants), ``Cells`` (cell-list scratch),
+``Split`` (how the pairs and grains are divided among threads), ``Params`` (the scalars
+of a call) and ``Work`` (accumulators, diagnostics, scratch). The contact law is a
+namedtuple of its own, defined with the law (`sim.kernels.contact`).
+
+A scene without rotation passes zero-length arrays for the angular fields; the kernels
+compiled for a frictionless law never touch them.
+"""
+
+from collections import namedtuple
+
+# Mobile grains first (indices < n_mobile), then the fixed base disks. vdx, vdy, wd: the
+# velocities the damping forces see (the velocity arrays themselves for "half_step").
+# x_ref, y_ref: positions at the last pair-list build (mobile grains); area: pi R**2.
+Grains = namedtuple("Grains", [
+    "x", "y", "vx", "vy", "omega", "fx", "fy", "torque", "vdx", "vdy", "wd", "image_x",
+    "x_ref", "y_ref", "radius", "inv_mass", "inv_inertia", "is_large", "area", "n_mobile"])
+
+# (i, j) with i < j; x_i - x_j + shift is the nearest-image separation; rc2 = (R_i + R_j)**2;
+# frac = R_i / (R_i + R_j) (contact point); c: the contact law's own per-pair constants
+# (N_CONSTANTS, capacity), one row each (`sim.kernels.contact`); count: (1,) the number of
+# listed pairs. All are written by the pair-list build only.
+Pairs = namedtuple("Pairs", ["i", "j", "shift", "rc2", "frac", "c", "count"])
+
+# Cell-list scratch of the build: cell of each grain, counting-sort offsets, grains by cell.
+Cells = namedtuple("Cells", ["of", "start", "fill", "items"])
+
+# The division of work among threads (`sim.kernels.parallel`). The result never depends
+# on it. col: the first cell column of each slab (threads + 1); chunk: the first pair of
+# each slab's share of the list (threads + 1); col_pair: the first pair found in each cell
+# column; flags: per pair, bit 0 / 1 set where grain i / j is touched by two slabs (its
+# forces are added after the threads, in list order); defer: the flagged pairs' force
+# terms, one slot per flagged pair in list order (n_out rows of `defer_cap`); defer_base:
+# the first slot of each slab; defer_pair: the pair of each slot; block_flags: per block of
+# BLOCK pairs of a slab (slab t's block q is entry chunk[t] // BLOCK + t + q), whether it
+# holds a flagged pair; mask: per-grain scratch; bufs: one force block buffer per slab;
+# deep: each slab's deep-overlap answer.
+Split = namedtuple("Split", [
+    "threads", "col", "chunk", "col_pair", "flags", "block_flags", "defer", "defer_base",
+    "defer_pair", "mask", "bufs", "deep"])
+# The same fields on one thread (threads = 1, nothing flagged): a type of its own, so that
+# the run loop compiled for it contains none of the threaded passes.
+Serial = namedtuple("Serial", Split._fields)
+
+# The scalars of one call. gx, gy: gravity (changes at the tilt); deep2: overlap bound
+# (r**2 < deep2 r_c**2 stops the run); inv_band_h: 1 / height of a rebuild band (0: one
+# band); predict: damping with the predicted v(t + dt) (else v(t + dt/2) itself).
+Params = namedtuple("Params", [
+    "period", "top", "use_top", "use_base", "gx", "gy", "dt", "skin", "small_radius",
+    "max_radius", "max_step_fraction", "deep2", "predict", "inv_band_h", "inv_layer_width",
+    "n_layers", "profile_stride"])
+
+# Accumulators and scratch. layer_sums: (grain blocks, layers, N_LAYER_SUMS), the profile
+# sums of each block of GRAIN_BLOCK grains (summed over blocks when read, so the result does
+# not depend on the threads); band_parts: (grain blocks, bands, 4) displacement ranges since
+# the build; disp_range: (2,) the half range that decides the next rebuild; block_status:
+# (grain blocks, 2) each block's drift status and first bad grain; n_profile_steps: (1,);
+# diag: `sim.kernels.status`.
+Work = namedtuple("Work", [
+    "layer_sums", "band_parts", "band_range", "disp_range", "block_status", "n_profile_steps",
+    "diag"])
+
+# Grains per block of the kick and drift passes: blocks are what threads share out, and
+# each keeps its own layer sums and displacement bands.
+GRAIN_BLOCK = 512
+# Pairs per block of the force loop: the block buffer (a few rows of BLOCK doubles, 10 KB)
+# stays in the L1 cache between the vectorised law and the scatter.
+BLOCK = 256

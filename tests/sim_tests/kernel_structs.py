@@ -1,0 +1,33 @@
+"""The kernels' structures (sim.kernels.layout) built from bare arrays, for kernel tests."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from sim.kernels.contact_lj import N_CONSTANTS
+from sim.kernels.layout import Cells, Grains, Pairs, Params
+
+
+def grains(x, y, radius, n_mobile, **given) -> Grains:
+    """Grains with the given arrays; every other per-grain array zero (image_x int64)."""
+    n = x.size
+    fields = {f: np.zeros(n) for f in Grains._fields if f != "n_mobile"}
+    fields["image_x"] = np.zeros(n, np.int64)
+    fields.update(x=x, y=y, radius=radius, n_mobile=n_mobile, **given)
+    return Grains(**fields)
+
+
+def pairs(cap: int, index=np.uint32) -> Pairs:
+    return Pairs(np.zeros(cap, index), np.zeros(cap, index), np.zeros(cap), np.zeros(cap),
+                 np.zeros(cap), np.zeros((N_CONSTANTS, cap)), np.zeros(1, np.int64))
+
+
+def cells(n: int, n_cells: int) -> Cells:
+    return Cells(np.zeros(n, np.int64), np.zeros(n_cells + 1, np.int64),
+                 np.zeros(n_cells + 1, np.int64), np.zeros(n, np.int64))
+
+
+def params(period, skin, small_radius, max_radius) -> Params:
+    """What the pair-list build reads (the rest: the base scene's values)."""
+    return Params(float(period), 40.0, True, True, 0.0, -10.0, 1e-3, float(skin),
+                  float(small_radius), float(max_radius), 0.2, 0.25, False, 0.0, 1.0, 0, 1)

@@ -1,0 +1,82 @@
+"""The force loop's block passes: vectorised where Numba has the noalias flag, and the same
+forces, bit for bit, as the same code compiled as a plain scalar loop (the fallback).
+
+Only the machine code is inspected here, never the clock (speed: scripts/bench_step.py).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from numba import njit
+from sim_scenes import small_scene_data
+
+from sim.config import scene_from_dict
+from sim.engine import Engine
+from sim.kernels import _jit, contact_lj
+from sim.kernels.forces import pair_forces
+from sim.kernels.layout import BLOCK
+
+BLOCKS = {True: contact_lj.frictional_block, False: contact_lj.frictionless_block}
+
+
+def _block_args(eng: Engine):
+    """A block pass's arguments for the engine's first block of pairs (its own buffer)."""
+    buf = np.zeros(contact_lj.FRICTIONAL.n_out * BLOCK)
+    return eng._law(), eng._grains(), eng._pairs(), np.uint64(0), BLOCK, 0.0, buf
+
+
+def _engine(rotation: bool) -> Engine:
+    """Some 800 grains: a few blocks of pairs, the last one partial."""
+    eng = Engine(scene_from_dict(small_scene_data(contact={"rotation": rotation},
+                                                  grains={"n_small": 800, "n_large": 8},
+                                                  chute={"length": 40.0, "height": 60.0})))
+    eng.advance(1500)  # settled: most listed pairs in contact
+    return eng
+
+
+@pytest.mark.skipif(not _jit.NOALIAS, reason="this Numba has no noalias flag: scalar fallback")
+@pytest.mark.parametrize("rotation", [True, False], ids=["frictional", "frictionless"])
+def test_block_pass_is_vectorised(rotation):
+    eng = _engine(rotation)
+    ops = _jit.packed_ops(BLOCKS[rotation], *_block_args(eng))
+    assert ops["vdivpd"] >= 1 and ops["vfmadd"] >= 1, ops
+    if rotation:  # the frictional law needs r itself: a packed square root
+        assert ops["vsqrtpd"] >= 1, ops
+
+
+@pytest.mark.parametrize("rotation", [True, False], ids=["frictional", "frictionless"])
+def test_block_pass_compiled_scalar_gives_the_same_forces(rotation):
+    """The fallback (the same source without noalias) and the vectorised pass agree bit for
+    bit: the vector lanes do the scalar arithmetic, rounding included."""
+    eng = _engine(rotation)
+    law, g, pairs = eng._law(), eng._grains(), eng._pairs()
+    plain = njit(error_model="numpy", fastmath=_jit.FASTMATH)(BLOCKS[rotation].py_func)
+    n = int(pairs.count[0])
+    assert n > 2 * BLOCK and n % BLOCK  # several blocks, the last one partial
+
+    def terms(block):
+        out = []
+        for b0 in range(0, n, BLOCK):
+            buf = np.zeros(contact_lj.FRICTIONAL.n_out * BLOCK)
+            block(law, g, pairs, np.uint64(b0), min(BLOCK, n - b0), 0.0, buf)
+            out.append(buf)
+        return np.concatenate(out)
+    vectorised = terms(BLOCKS[rotation])
+    np.testing.assert_array_equal(terms(plain), vectorised)
+    assert np.count_nonzero(vectorised[:BLOCK]) > BLOCK / 4  # in contact: nonzero terms
+
+
+def test_forces_of_the_block_loop_are_those_of_a_pair_by_pair_loop():
+    """Block boundaries change nothing: all pairs in one call or pair by pair."""
+    eng = _engine(True)
+    law, g, pairs, split = eng._law(), eng._grains(), eng._pairs(), eng._split()
+    n = int(pairs.count[0])
+    forces = []
+    for step in (n, 1):
+        for a in (g.fx, g.fy, g.torque):
+            a[:] = 0.0
+        for k0 in range(0, n, step):
+            pair_forces(law, g, pairs, split, 0, k0, min(k0 + step, n), 0.0, split.bufs[0], 0)
+        forces.append(np.concatenate([g.fx.copy(), g.fy.copy(), g.torque.copy()]))
+    np.testing.assert_array_equal(forces[0], forces[1])
