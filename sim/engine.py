@@ -98,8 +98,9 @@ class Engine:
         n_bands = int(math.ceil(ch.height / band_h)) + 1 if local else 1
         self._band_range = np.zeros((n_bands, 4))
         n_blocks = n_grain_blocks(self.state.n_mobile)  # sim.kernels.integrate
-        self._band_parts = np.zeros((n_blocks, n_bands, 4))
-        self._block_status = np.zeros((n_blocks, 2), np.int64)
+        parts = max(min(int(scene.parallel.threads), MAX_THREADS), 1)
+        self._band_parts = np.zeros((parts, n_bands, 4))  # one a thread
+        self._block_status = np.zeros((parts, 2), np.int64)
         self._grain_area = np.pi * self.state.radius ** 2  # for the area-fraction profile
         # velocities the damping forces see (sim.kernels.integrate); 0 for base disks
         self._predict = scene.protocol.damping_velocity == "predicted"

@@ -81,7 +81,8 @@ def _forces(law, g, pairs, split, deep2):
 def _kicks(law, g, p, w, split, finish, start_next, accumulate, do_drift):
     if _threaded(split):
         def threaded(law, g, p, w, split, finish, start_next, accumulate, do_drift):
-            return kick_drift_parallel(law, g, p, w, finish, start_next, accumulate, do_drift)
+            return kick_drift_parallel(law, g, p, w, split.threads, finish, start_next,
+                                       accumulate, do_drift)
         return threaded
 
     def serial(law, g, p, w, split, finish, start_next, accumulate, do_drift):

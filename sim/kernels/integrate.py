@@ -3,12 +3,17 @@
 Only the mobile grains (indices < n_mobile) are integrated; base disks never move. Between
 two force evaluations a grain needs the closing half kick of step k, its contribution to
 the layer profiles (full-step velocity), the opening half kick of step k+1, then the drift.
-The grains are taken in blocks of GRAIN_BLOCK (`sim.kernels.layout`): per block, the kicks,
-the profile sums and the damping velocities (below) in one loop (`kick_block`), then the
-drift in a second loop over the same, cached, grains (`drift_block`), kept separate because
-its rare branches (wall, checks) slow a fused loop down by an order of magnitude (measured:
-55 ns against 4 ns a grain). Each block keeps its own profile sums and displacement ranges,
-so threads can share out the blocks and the result does not depend on how many there are. The drift does not wrap x into
+The kicks, the profile sums and the damping velocities (below) are one loop (`kick_range`),
+the drift a second (`drift_range`), kept separate because its rare branches (wall, checks)
+slow a fused loop down by an order of magnitude (measured: 55 ns against 4 ns a grain). One
+thread runs them over all grains; threads each over a run of whole blocks of GRAIN_BLOCK
+grains (`sim.kernels.layout`). The profile sums are kept per block whoever runs it, and
+the displacement ranges per run (their minima and maxima are exact in any order), so the
+result does not depend on the threads. Grain indices are unsigned in these loops: the
+negative-index test on every access cost 60 % of them (kick and drift, 2,020 grains: 24 ->
+15 ns a grain). These passes are separately compiled helpers, not inlined: inlined into
+a prange body they compiled to different arithmetic (last-bit differences from the serial
+pass), so serial and threaded runs call the same machine code. The drift does not wrap x into
 the periodic box: the pair list stores each pair's periodic shift, so x stays continuous
 until the next neighbour build wraps it (x + image_x * period is the unwrapped position
 at all times).
@@ -42,22 +47,27 @@ def n_grain_blocks(n_mobile: int) -> int:
 
 
 @helper
-def kick_block(law, g, a0, a1, p, finish, start_next, accumulate, sums):
+def kick_range(law, g, a0, a1, p, finish, start_next, accumulate, sums):
     """finish: closing half kick; accumulate: add full-step values to the layer sums;
     start_next: opening half kick of the next step (same f, so the same increment), the
     velocity the next force evaluation damps with, vd (with ``p.predict`` the estimate
     v(t + dt) = v(t + dt/2) + dt/2 a(t); without, vd is v itself: the engine passes the
     velocity arrays as vd), and f zeroed for that evaluation (the base disks' entries are
-    zeroed by the caller). Grains a0 <= i < a1."""
+    zeroed by the caller). Grains a0 <= i < a1, one grain block: its profile sums."""
     rotates = contact.rotates(law)
     half_dt = 0.5 * p.dt
     gx, gy, predict = p.gx, p.gy, p.predict
     inv_layer_width, n_layers = p.inv_layer_width, p.n_layers
-    vx, vy, omega, y = g.vx, g.vy, g.omega, g.y
-    for i in range(a0, a1):
-        ax = half_dt * (g.fx[i] * g.inv_mass[i] + gx)
-        ay = half_dt * (g.fy[i] * g.inv_mass[i] + gy)
-        aw = half_dt * g.torque[i] * g.inv_inertia[i] if rotates else 0.0
+    # every array bound once, before the loop (a field read inside it costs a reference
+    # count update per grain)
+    vx, vy, omega, y, fx, fy, torque = g.vx, g.vy, g.omega, g.y, g.fx, g.fy, g.torque
+    inv_mass, inv_inertia, is_large, area = g.inv_mass, g.inv_inertia, g.is_large, g.area
+    vdx, vdy, wd = g.vdx, g.vdy, g.wd
+    # unsigned indices: no negative-index test on each access (worth 60 % of this loop)
+    for i in range(np.uint64(a0), np.uint64(a1)):
+        ax = half_dt * (fx[i] * inv_mass[i] + gx)
+        ay = half_dt * (fy[i] * inv_mass[i] + gy)
+        aw = half_dt * torque[i] * inv_inertia[i] if rotates else 0.0
         if finish:
             vx[i] += ax
             vy[i] += ay
@@ -70,22 +80,22 @@ def kick_block(law, g, a0, a1, p, finish, start_next, accumulate, sums):
                 if rotates:
                     sums[layer, LAYER_OMEGA] += omega[i]
                 sums[layer, LAYER_COUNT] += 1.0
-                sums[layer, LAYER_LARGE] += g.is_large[i]
-                sums[layer, LAYER_AREA] += g.area[i]
+                sums[layer, LAYER_LARGE] += is_large[i]
+                sums[layer, LAYER_AREA] += area[i]
         if start_next:
             vx[i] += ax
             vy[i] += ay
             if rotates:
                 omega[i] += aw
             if predict:  # otherwise vdx, vdy, wd ARE vx, vy, omega (the same arrays)
-                g.vdx[i] = vx[i] + ax
-                g.vdy[i] = vy[i] + ay
+                vdx[i] = vx[i] + ax
+                vdy[i] = vy[i] + ay
                 if rotates:
-                    g.wd[i] = omega[i] + aw
-            g.fx[i] = 0.0  # f is spent: zero it for the next evaluation (saves a pass)
-            g.fy[i] = 0.0
+                    wd[i] = omega[i] + aw
+            fx[i] = 0.0  # f is spent: zero it for the next evaluation (saves a pass)
+            fy[i] = 0.0
             if rotates:
-                g.torque[i] = 0.0
+                torque[i] = 0.0
 
 
 @helper
@@ -142,18 +152,19 @@ def rebuild_range(band_range, has_fixed, disp_range):
 
 
 @helper
-def drift_block(g, a0, a1, p, band_range):
+def drift_range(g, a0, a1, p, band_range):
     """x += dt v for grains a0 <= i < a1, with the top wall and the checks: returns (status,
     first bad grain or -1), and widens band_range[band] (lowest and highest x and y
     displacement since the last build) with each grain's, its band being its height at the
     build times p.inv_band_h."""
-    x, y, vx, vy = g.x, g.y, g.vx, g.vy
+    x, y, vx, vy, vdy, radius = g.x, g.y, g.vx, g.vy, g.vdy, g.radius
+    image_x, x_ref, y_ref = g.image_x, g.x_ref, g.y_ref  # bound before the loop, as above
     period, dt, top, use_top, use_base = p.period, p.dt, p.top, p.use_top, p.use_base
     max_step_fraction, predict, inv_band_h = p.max_step_fraction, p.predict, p.inv_band_h
     status = OK
     bad = -1
     top_band = band_range.shape[0] - 1
-    for i in range(a0, a1):
+    for i in range(np.uint64(a0), np.uint64(a1)):  # unsigned, as in kick_range
         sx = dt * vx[i]
         sy = dt * vy[i]
         xi = x[i] + sx
@@ -161,28 +172,28 @@ def drift_block(g, a0, a1, p, band_range):
         if not (math.isfinite(xi) and math.isfinite(yi)):
             if status == OK:
                 status = NONFINITE
-                bad = i
+                bad = np.int64(i)
             continue
-        lim = max_step_fraction * g.radius[i]
+        lim = max_step_fraction * radius[i]
         if sx * sx + sy * sy > lim * lim and status == OK:
             status = TOO_FAST
-            bad = i
+            bad = np.int64(i)
         if use_top:
-            ceiling = top - g.radius[i]
+            ceiling = top - radius[i]
             if yi > ceiling:
                 yi = 2.0 * ceiling - yi
                 if vy[i] > 0.0:
                     vy[i] = -vy[i]
                     if predict:  # the damping velocity bounces too (else it IS vy)
-                        g.vdy[i] = -g.vdy[i]
+                        vdy[i] = -vdy[i]
         if use_base and yi < 0.0 and status == OK:
             status = BELOW_BASE
-            bad = i
+            bad = np.int64(i)
         x[i] = xi
         y[i] = yi
-        dx = xi + g.image_x[i] * period - g.x_ref[i]
-        dy = yi - g.y_ref[i]
-        band = min(max(int(g.y_ref[i] * inv_band_h), 0), top_band)
+        dx = xi + image_x[i] * period - x_ref[i]
+        dy = yi - y_ref[i]
+        band = min(max(int(y_ref[i] * inv_band_h), 0), top_band)
         band_range[band, 0] = min(band_range[band, 0], dx)
         band_range[band, 1] = max(band_range[band, 1], dx)
         band_range[band, 2] = min(band_range[band, 2], dy)
@@ -191,24 +202,28 @@ def drift_block(g, a0, a1, p, band_range):
 
 
 @helper
-def kick_drift_block(law, g, p, w, b, finish, start_next, accumulate, do_drift):
-    """Block b of the mobile grains: the kicks (and profile sums), then (do_drift) the drift;
-    its status and first bad grain go to w.block_status[b]."""
-    a0 = b * GRAIN_BLOCK
-    a1 = min(a0 + GRAIN_BLOCK, g.n_mobile)
-    kick_block(law, g, a0, a1, p, finish, start_next, accumulate, w.layer_sums[b])
+def kick_drift_part(law, g, p, w, part, n_parts, finish, start_next, accumulate, do_drift):
+    """Part ``part`` of ``n_parts`` (a run of whole grain blocks): the kicks (and profile
+    sums), then (do_drift) the drift, with its displacement ranges in w.band_parts[part] and
+    its status and first bad grain in w.block_status[part]."""
+    n_blocks = w.layer_sums.shape[0]
+    b0, b1 = part * n_blocks // n_parts, (part + 1) * n_blocks // n_parts
+    a0, a1 = b0 * GRAIN_BLOCK, min(b1 * GRAIN_BLOCK, g.n_mobile)
+    for b in range(b0, b1):
+        kick_range(law, g, b * GRAIN_BLOCK, min((b + 1) * GRAIN_BLOCK, a1), p, finish,
+                   start_next, accumulate, w.layer_sums[b])
     status, bad = OK, -1
     if do_drift:
-        bands = w.band_parts[b]
+        bands = w.band_parts[part]
         reset_bands(bands)
-        status, bad = drift_block(g, a0, a1, p, bands)
-    w.block_status[b, 0] = status
-    w.block_status[b, 1] = bad
+        status, bad = drift_range(g, a0, a1, p, bands)
+    w.block_status[part, 0] = status
+    w.block_status[part, 1] = bad
 
 
 @helper
-def combine_blocks(g, w, do_drift):
-    """After all blocks: the first bad grain (lowest index, as one loop over all grains
+def combine_parts(g, w, n_parts, do_drift):
+    """After all parts: the first bad grain (lowest index, as one loop over all grains
     would find it) into w.diag, and the displacement ranges into w.disp_range; returns the
     drift status."""
     if not do_drift:
@@ -216,7 +231,7 @@ def combine_blocks(g, w, do_drift):
     status = OK
     band_range = w.band_range
     reset_bands(band_range)
-    for b in range(w.block_status.shape[0]):
+    for b in range(n_parts):
         if status == OK and w.block_status[b, 0] != OK:
             status = w.block_status[b, 0]
             w.diag[DIAG_GRAIN] = w.block_status[b, 1]
@@ -232,7 +247,6 @@ def combine_blocks(g, w, do_drift):
 
 @helper
 def kick_drift(law, g, p, w, finish, start_next, accumulate, do_drift):
-    """`kick_drift_block` over every block on this thread, then `combine_blocks`."""
-    for b in range(w.block_status.shape[0]):
-        kick_drift_block(law, g, p, w, b, finish, start_next, accumulate, do_drift)
-    return combine_blocks(g, w, do_drift)
+    """`kick_drift_part` over all grains at once, on this thread."""
+    kick_drift_part(law, g, p, w, 0, 1, finish, start_next, accumulate, do_drift)
+    return combine_parts(g, w, 1, do_drift)

@@ -57,16 +57,16 @@ Params = namedtuple("Params", [
 
 # Accumulators and scratch. layer_sums: (grain blocks, layers, N_LAYER_SUMS), the profile
 # sums of each block of GRAIN_BLOCK grains (summed over blocks when read, so the result does
-# not depend on the threads); band_parts: (grain blocks, bands, 4) displacement ranges since
-# the build; disp_range: (2,) the half range that decides the next rebuild; block_status:
-# (grain blocks, 2) each block's drift status and first bad grain; n_profile_steps: (1,);
-# diag: `sim.kernels.status`.
+# not depend on the threads); band_parts: (threads, bands, 4) each thread's displacement
+# ranges since the build, band_range (bands, 4) all of them; disp_range: (2,) the half
+# range that decides the next rebuild; block_status: (threads, 2) each thread's drift
+# status and first bad grain; n_profile_steps: (1,); diag: `sim.kernels.status`.
 Work = namedtuple("Work", [
     "layer_sums", "band_parts", "band_range", "disp_range", "block_status", "n_profile_steps",
     "diag"])
 
 # Grains per block of the kick and drift passes: blocks are what threads share out, and
-# each keeps its own layer sums and displacement bands.
+# each keeps its own layer sums.
 GRAIN_BLOCK = 512
 # Pairs per block of the force loop: the block buffer (a few rows of BLOCK doubles, 10 KB)
 # stays in the L1 cache between the vectorised law and the scatter.

@@ -10,8 +10,9 @@
   grains (exactly, from the pairs near the slab boundaries), their terms are set aside by
   the threads and added after them in list order (`sim.kernels.forces`). Every grain's
   forces are thus summed in the serial order; no per-thread copies, one parallel region.
-- Kicks and drift: the fixed blocks of `sim.kernels.integrate` shared out; each keeps its
-  own profile sums and displacement ranges, so nothing depends on which thread ran it.
+- Kicks and drift: the fixed grain blocks of `sim.kernels.integrate` shared out, a run of
+  whole blocks a thread; each block keeps its own profile sums, so nothing depends on
+  which thread ran it.
 
 A step is two parallel regions (forces; kicks and drift), a rebuild one more. Threads never
 change the trajectory, the profiles or the failure reports, and the engine uses the same
@@ -24,7 +25,7 @@ from numba import prange
 from sim.kernels._jit import helper, parallel_kernel
 from sim.kernels.layout import BLOCK
 from sim.kernels.forces import add_deferred, pair_forces
-from sim.kernels.integrate import combine_blocks, kick_drift_block
+from sim.kernels.integrate import combine_parts, kick_drift_part
 from sim.kernels.neighbors import search_columns, sort_into_cells
 
 
@@ -172,8 +173,10 @@ def forces_parallel(law, g, pairs, split, deep2):
 
 
 @parallel_kernel
-def kick_drift_parallel(law, g, p, w, finish, start_next, accumulate, do_drift):
-    """`sim.kernels.integrate.kick_drift` with the blocks shared out among the threads."""
-    for b in prange(w.block_status.shape[0]):
-        kick_drift_block(law, g, p, w, b, finish, start_next, accumulate, do_drift)
-    return combine_blocks(g, w, do_drift)
+def kick_drift_parallel(law, g, p, w, threads, finish, start_next, accumulate, do_drift):
+    """`sim.kernels.integrate.kick_drift` with the grain blocks shared out among the
+    threads, a run of whole blocks each."""
+    n_parts = min(threads, w.layer_sums.shape[0])
+    for part in prange(n_parts):
+        kick_drift_part(law, g, p, w, part, n_parts, finish, start_next, accumulate, do_drift)
+    return combine_parts(g, w, n_parts, do_drift)
