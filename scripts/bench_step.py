@@ -3,11 +3,18 @@
     python scripts/bench_step.py [--steps 4000] [--repeats 5] [--settle 20000]
 
 For each scene: settle (vertical gravity), tilt, let the flow develop, then (compilation
-excluded by a warm-up) time, as CPU time of the thread, `Engine.advance` and, separately, its parts on the same state:
-the force loop, the pair-list rebuild (times the rebuilds the timed steps needed) and the
-output (one record: observables, writer append and sync, per output interval). Every
-figure is the median of ``--repeats`` and the variants are timed interleaved in the same
-process, so the ratios hold on a shared, noisy machine even when the absolute times drift.
+excluded by a warm-up) time, as CPU time of the thread, `Engine.advance` and, separately,
+its parts on the same state: the force loop (repeated inside one compiled call, so the
+call's own cost is not counted), the pair-list rebuild (times the rebuilds the timed steps
+needed) and the output (one record: observables, writer append and sync, per output
+interval). Every figure is the median of ``--repeats`` and the variants are timed
+interleaved in the same process, so the ratios hold on a shared, noisy machine even when
+the absolute times drift. "first kernels" rows drive the frozen kernels of
+scripts/baseline_kernels with the same engine and state.
+
+It also prints the assembly check of the force loop's block passes (packed square roots and
+divisions in the machine code) and what a call of the run loop costs with the kernels'
+structured arguments against the first kernels' positional ones.
 """
 
 from __future__ import annotations
@@ -19,18 +26,71 @@ import tempfile
 import time
 from pathlib import Path
 
+import numba
 import numpy as np
+from llvmlite.binding import get_host_cpu_name as host_cpu_name
 
 from sim.config import merge, scene_from_dict
 from sim.engine import Engine
-from sim.kernels import forces as new_forces
-from sim.kernels import neighbors as new_neighbors
+from sim.kernels import _jit, contact_lj
+from sim.kernels.advance import contact_forces
+from sim.kernels.layout import BLOCK
+from sim.kernels.neighbors import build_pairs
 from sim.simulation import Simulation
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import baseline_kernels  # noqa: E402  (the kernels before issue 5, frozen)
+import baseline_kernels  # noqa: E402  (the first kernels, frozen)
 from baseline_kernels import forces as old_forces  # noqa: E402
 from baseline_kernels import neighbors as old_neighbors  # noqa: E402
+
+
+@numba.njit
+def _repeat_forces(law, g, pairs, split, reps):
+    for _ in range(reps):
+        contact_forces(law, g, pairs, split, 0.0)
+
+
+@numba.njit
+def _repeat_first_forces(rotating, x, y, vx, vy, omega, i, j, n, shift, rc2, sig2, frac, gamma_n,
+                         gamma_s, mu, fx, fy, torque, reps):
+    for _ in range(reps):
+        if rotating:
+            old_forces.contact_forces_frictional(x, y, vx, vy, omega, i, j, n, shift, rc2, sig2,
+                                                 frac, gamma_n, gamma_s, mu, fx, fy, torque)
+        else:
+            old_forces.contact_forces_frictionless(x, y, vx, vy, i, j, n, shift, rc2, sig2,
+                                                   gamma_n, fx, fy)
+
+
+def simd_check(engines: dict[bool, Engine]) -> bool:
+    """Print and return whether the force loop's block passes compiled to packed AVX
+    arithmetic (vsqrtpd / vdivpd on ymm registers), for the types of the engines (by
+    rotating)."""
+    print(f"\nforce loop, block passes (Numba {numba.__version__}, noalias flag "
+          f"{'on' if _jit.NOALIAS else 'off: scalar fallback'}, CPU {host_cpu_name()}):")
+    ok = True
+    for name, block, needs in (("frictional", contact_lj.frictional_block, ("vsqrtpd", "vdivpd")),
+                               ("frictionless", contact_lj.frictionless_block, ("vdivpd",))):
+        e = engines[name == "frictional"]
+        buf = np.zeros(contact_lj.FRICTIONAL.n_out * BLOCK)
+        ops = _jit.packed_ops(block, e._law(), e._grains(), e._pairs(), np.uint64(0), BLOCK, 0.0,
+                              buf)
+        vector = all(ops[op] > 0 for op in needs)
+        ok &= vector
+        print(f"  {name:13s} " + ", ".join(f"{op} {ops[op]}" for op in ops)
+              + f"  -> {'vectorised' if vector else 'SCALAR'}")
+    return ok
+
+
+def call_cost(case_new: Case, case_first: Case, repeats: int = 200) -> tuple[float, float]:
+    """CPU time of one run-loop call doing no step (argument passing, type dispatch and the
+    engine's bookkeeping): the kernels' structures against the first kernels' argument list."""
+    out = []
+    for case in (case_new, case_first):
+        eng = case.engine
+        out.append(_timed(lambda: [eng._call_kernel(0, False) for _ in range(repeats)], 5)
+                   / repeats)
+    return out[0], out[1]
 
 
 def _timed(fn, repeats):
@@ -62,16 +122,16 @@ class Case:
         eng.advance(develop)
         self.n = eng.state.n_mobile
 
-    def forces(self):
+    def forces(self, reps=1):
+        """The whole force loop, ``reps`` times in one compiled call."""
         e, s, c = self.engine, self.engine.state, self.scene.contact
-        p, n = e._pair_arrays, e._n_pairs[0]
-        k = old_forces if self.baseline else new_forces
-        if e.rotating:
-            k.contact_forces_frictional(s.x, s.y, s.vx, s.vy, s.omega, p[0], p[1], n, *p[2:],
-                                        c.gamma_n, c.gamma_s, c.mu, s.fx, s.fy, s.torque)
-        else:
-            k.contact_forces_frictionless(s.x, s.y, s.vx, s.vy, p[0], p[1], n, *p[2:5],
-                                          c.gamma_n, s.fx, s.fy)
+        if not self.baseline:
+            _repeat_forces(e._law(), e._grains(), e._pairs(), e._split(), reps)
+            return
+        i, j, shift, rc2, frac, sig2 = e._pair_arrays
+        _repeat_first_forces(e.rotating, s.x, s.y, s.vx, s.vy, s.omega if e.rotating else s.vx,
+                             i, j, e._n_pairs[0], shift, rc2, sig2, frac, c.gamma_n, c.gamma_s,
+                             c.mu, s.fx, s.fy, s.torque if e.rotating else s.fx, reps)
 
     def record_time(self, repeats=3):
         """Median time of one record (observables, append, sync); one step between them."""
@@ -83,10 +143,14 @@ class Case:
 
     def build(self):
         e, s = self.engine, self.engine.state
-        k = old_neighbors if self.baseline else new_neighbors
-        k.build_pairs(s.x, s.y, s.image_x, s.radius, s.n_mobile, self.scene.chute.length,
-                    self.scene.neighbor.skin, e.small_radius, e.max_radius, e._cell_of, e._cell_start,
-                    e._cell_fill, e._cell_items, *e._pair_arrays)
+        if not self.baseline:
+            build_pairs(e._law(), e._grains(), e._pairs(), e._cells(), e._params(), e._col_pair)
+            return
+        i, j, shift, rc2, frac, sig2 = e._pair_arrays
+        old_neighbors.build_pairs(s.x, s.y, s.image_x, s.radius, s.n_mobile,
+                                  self.scene.chute.length, self.scene.neighbor.skin,
+                                  e.small_radius, e.max_radius, e._cell_of, e._cell_start,
+                                  e._cell_fill, e._cell_items, i, j, shift, rc2, sig2, frac)
 
 
 def main(argv=None):
@@ -96,7 +160,7 @@ def main(argv=None):
     p.add_argument("--settle", type=int, default=20000)
     p.add_argument("--develop", type=int, default=20000, help="flow steps before timing")
     p.add_argument("--no-baseline", action="store_true",
-                   help="skip the side-by-side run of the kernels before issue 5")
+                   help="skip the side-by-side run of the first kernels")
     p.add_argument("--threads", action="store_true",
                    help="also time 1 against 2 threads (parallel.threads) on long chutes "
                         "(wall time: run it on an idle machine)")
@@ -124,6 +188,8 @@ def main(argv=None):
             c.forces()
             c.build()
             c.record_time(1)
+        if not args.no_baseline:
+            costs = call_cost(cases[0], cases[2])
         timings = {c.name: {"step": [], "force": [], "build": [], "record": [], "rebuilds": []}
                    for c in cases}
         for _ in range(args.repeats):
@@ -133,7 +199,7 @@ def main(argv=None):
                 c.engine.accumulate_profiles = c.profiles
                 t["step"].append(_timed(lambda: c.engine.advance(args.steps), 1) / args.steps)
                 t["rebuilds"].append(c.engine.rebuilds - r0)
-                t["force"].append(_timed(c.forces, 20) )
+                t["force"].append(_timed(lambda: c.forces(20), 1) / 20)
                 t["build"].append(_timed(c.build, 5))
                 t["record"].append(c.record_time())
         for c in cases:
@@ -159,12 +225,17 @@ def main(argv=None):
     pairs = [("local rebuild criterion", name + " global", name)
              for name in ("b20 rotation", "b20 no rotation")]
     if not args.no_baseline:
-        pairs += [("all of issue 5 so far", name + " before", name)
+        pairs += [("against first kernels", name + " before", name)
                   for name in ("b20 rotation", "b20 no rotation")]
     print(f"\n{'change':24s} {'scene':17s} {'before ns':>9s} {'after ns':>9s} {'after/before':>12s}")
     for change, before, after in pairs:
         b, a = by[before][3], by[after][3]
         print(f"{change:24s} {after:17s} {b:9.1f} {a:9.1f} {a / b:12.3f}")
+    simd_check({True: cases[0].engine, False: cases[1].engine})
+    if not args.no_baseline:
+        print(f"\none run-loop call, no step: {costs[0] * 1e6:.1f} us with the structures, "
+              f"{costs[1] * 1e6:.1f} us with the first kernels' arguments (a step: "
+              f"{by['b20 rotation'][2]:.1f} us)")
     if args.scaling:
         scaling(args.repeats, args.settle, args.develop)
     if args.threads:
