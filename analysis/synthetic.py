@@ -27,12 +27,17 @@ from dataclasses import asdict, dataclass, field, replace
 import numpy as np
 import xarray as xr
 
-from datasets import schema
+from datasets import identity, schema
 from datasets.writer import RunLayout, RunWriter
 
 BASE_DIAMETER = 2.0 / 3.0  # MODEL.md: small diameter reduced by a third
 DT = 1e-3
 SETTLE_STEPS = 20_000
+
+
+# Fields of SyntheticRun that plant the observables (the "physics" of a synthetic run).
+_PLANTED = ("surface", "shear_rate", "spin", "speed", "spinup_time", "alpha", "h0", "h_top",
+            "rise_rate", "noise", "n_layer")
 
 
 @dataclass(frozen=True)
@@ -48,7 +53,8 @@ class SyntheticRun:
         Small diameters are uniform in [d_small_min, 1] (1: monodisperse; paper Fig. 10
         uses 0.75).
     run_id : str, optional
-        Defaults to ``"synthetic-b<beta>-D<d_large>-s<seed>"``.
+        Defaults to ``"synthetic-b<beta>-D<d_large>-s<seed>-<first digits of the scene
+        key>"``.
     chute_length : float
         Period of the chute in x.
     n_time : int
@@ -173,11 +179,38 @@ class SyntheticRun:
                          rotation=self.rotation, grain_fields=tuple(self.grain_fields),
                          chunk_records=self.chunk_records)
 
+    def scene(self) -> dict:
+        """The run's scene in the simulator's layout (sections of parameters), with the
+        planted answers in a ``synthetic`` section: what `datasets.identity.scene_key`
+        hashes, so that runs differing only in `seed` form one ensemble."""
+        interval = max(1, round(self.t_end / max(self.n_time - 1, 1) / DT))
+        planted = {k: v for k, v in asdict(self).items() if k in _PLANTED}
+        return {
+            "name": "synthetic",
+            "seed": int(self.seed),
+            "grains": {"n_small": int(self.n_small), "n_large": int(self.n_large),
+                       "d_small": 1.0, "d_large": float(self.d_large),
+                       "d_small_min": float(self.d_small_min)},
+            "contact": {"mu": 0.5, "gamma_n": 100.0,
+                        "gamma_s": 100.0 if self.rotation else 0.0,
+                        "rotation": bool(self.rotation)},
+            "chute": {"length": float(self.chute_length), "base_diameter": BASE_DIAMETER},
+            "protocol": {"beta_deg": float(self.beta_deg), "g": 10.0, "dt": DT,
+                         "settle_steps": SETTLE_STEPS,
+                         "steps": int(round(self.t_end / DT))},
+            "output": {"interval": int(interval), "layer_width": float(self.layer_width),
+                       "grain_fields": list(self.grain_fields),
+                       "chunk_records": int(self.chunk_records)},
+            "synthetic": planted,
+        }
+
     def attrs(self) -> dict:
         """Global attributes for `RunWriter.create` (param_* as the simulator names them)."""
-        run_id = self.run_id or f"synthetic-b{self.beta_deg:g}-D{self.d_large:g}-s{self.seed}"
+        scene = self.scene()
+        key = identity.scene_key(scene)
+        run_id = self.run_id or (f"synthetic-b{self.beta_deg:g}-D{self.d_large:g}-"
+                                 f"s{self.seed}-{key[:6]}")
         n_base = self.base_x.size
-        scene = {k: v for k, v in asdict(self).items() if k != "extra_attrs"}
         attrs = {
             "run_id": run_id,
             "seed": int(self.seed),
@@ -191,16 +224,10 @@ class SyntheticRun:
             "base_spacing": self.chute_length / n_base,
             "rotation": bool(self.rotation),
             "title": "synthetic chute-flow run with planted answers",
-            "param_protocol_beta_deg": float(self.beta_deg),
-            "param_grains_d_large": float(self.d_large),
-            "param_grains_d_small_min": float(self.d_small_min),
-            "param_grains_n_small": int(self.n_small),
-            "param_grains_n_large": int(self.n_large),
-            "param_contact_mu": 0.5,
-            "param_contact_gamma_n": 100.0,
-            "param_contact_gamma_s": 100.0 if self.rotation else 0.0,
-            "param_protocol_g": 10.0,
         }
+        for path, value in identity.flat_scene(scene).items():
+            if path not in ("name", "seed"):
+                attrs[schema.PARAM_PREFIX + path.replace(".", "_", 1)] = value
         attrs.update(self.extra_attrs)
         return attrs
 

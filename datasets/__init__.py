@@ -31,10 +31,12 @@ _LAZY = {
     "RunFileError": "datasets.errors",
     "SchemaError": "datasets.errors",
     "SkippedFilesWarning": "datasets.errors",
+    "DuplicateRunsWarning": "datasets.errors",
 }
 
 __all__ = [
     "SCHEMA_VERSION",
+    "DuplicateRunsWarning",
     "RunFileError",
     "RunLayout",
     "RunWriter",
@@ -48,7 +50,8 @@ __all__ = [
 ]
 
 if TYPE_CHECKING:  # static analysers see the real names
-    from datasets.errors import RunFileError, SchemaError, SkippedFilesWarning
+    from datasets.errors import (DuplicateRunsWarning, RunFileError, SchemaError,
+                                 SkippedFilesWarning)
     from datasets.reader import open_run, open_runs
     from datasets.validate import check, problems, safe_problems
     from datasets.writer import RunLayout, RunWriter

@@ -49,3 +49,8 @@ class SchemaError(RunFileError):
 
 class SkippedFilesWarning(UserWarning):
     """`open_runs(..., skip_bad=True)` left out files that could not be used."""
+
+
+class DuplicateRunsWarning(UserWarning):
+    """`open_runs` counted several files once: they hold the same trajectory (same scene
+    and seed, or the same parent state), e.g. a rerun or a copy."""

@@ -17,9 +17,10 @@ from collections.abc import Iterable
 import numpy as np
 import xarray as xr
 
-from datasets import schema
+from datasets import identity, schema
 from datasets._files import open_dataset
-from datasets.errors import RunFileError, SchemaError, SkippedFilesWarning
+from datasets.errors import (DuplicateRunsWarning, RunFileError, SchemaError,
+                             SkippedFilesWarning)
 from datasets.validate import identity_problems, problems
 
 __all__ = ["RunFileError", "expand_paths", "open_run", "open_runs"]
@@ -145,7 +146,7 @@ def open_runs(paths_or_globs: str | os.PathLike | Iterable[str | os.PathLike], *
             raise RunFileError(paths[0], f"none of the {len(paths)} files is usable: "
                                          + "; ".join(f"{s['path']}: {s['reason']}"
                                                      for s in skipped))
-        _refuse_duplicate_ids(runs)
+        runs, duplicates = _drop_duplicates(_common_run_coordinates(runs))
         try:
             # DATA.md, "Opening many runs lazily"; join="outer" pads runs of different
             # length (or grain count) with NaN instead of refusing them.
@@ -159,6 +160,9 @@ def open_runs(paths_or_globs: str | os.PathLike | Iterable[str | os.PathLike], *
         _close_all(opened)
         raise
     combined.set_close(lambda: _close_all(opened))
+    if duplicates:
+        combined.attrs["duplicate_files"] = json.dumps(duplicates)
+        warnings.warn(_duplicates_message(duplicates), DuplicateRunsWarning, stacklevel=2)
     if skipped:
         combined.attrs["skipped_files"] = json.dumps(skipped)
         warnings.warn(f"skipped {len(skipped)} bad run file(s): "
@@ -178,13 +182,40 @@ def _as_run(ds: xr.Dataset, path: pathlib.Path) -> xr.Dataset:
     # The run parameters must become coordinates: left as attributes, combine_attrs would
     # keep one value for all runs, or none (DATA.md).
     run = ds.expand_dims({schema.RUN: [str(ds.attrs["run_id"])]})
-    coords = {"run_id": (schema.RUN, [str(ds.attrs["run_id"])]),
-              "path": (schema.RUN, [os.fspath(path)])}
+    coords = {name: (schema.RUN, [value])
+              for name, value in run_coordinates(ds.attrs, path, ds.sizes).items()}
+    return run.assign_coords(coords)
+
+
+def run_coordinates(attrs: dict, path, sizes) -> dict:
+    """The coordinates along ``run`` of one run file, as scalars: identity (``run_id``,
+    ``scene_key``, ``trajectory``, ``parent_run_id``), ``path``, ``n_records``, the short
+    parameters of `schema.RUN_COORDINATES` and every scene parameter as ``section.key``
+    (`datasets.identity.scene_parameters`)."""
+    out = {**identity.run_identity(attrs), "path": os.fspath(path),
+           "n_records": int(sizes.get(schema.TIME, 0))}
     for coord, attr in schema.RUN_COORDINATES.items():
         default = "" if coord in _TEXT_RUN_COORDINATES else np.nan
-        value = ds.attrs.get(attr, default)
-        coords[coord] = (schema.RUN, [np.asarray(value).item()])
-    return run.assign_coords(coords)
+        out[coord] = np.asarray(attrs.get(attr, default)).item()
+    for name, value in identity.scene_parameters(attrs).items():
+        out[name] = str(value) if isinstance(value, str) else np.asarray(value).item()
+    return out
+
+
+def _common_run_coordinates(runs: list[xr.Dataset]) -> list[xr.Dataset]:
+    """Give every run the run coordinates any run has (a scene parameter newer software
+    added, say): NaN for numbers, "" for text where a file lacks one."""
+    kinds: dict[str, str] = {}
+    for ds in runs:
+        for name, c in ds.coords.items():
+            if c.dims == (schema.RUN,) and name != schema.RUN:
+                kinds.setdefault(name, c.dtype.kind)
+    out = []
+    for ds in runs:
+        missing = {name: (schema.RUN, ["" if kind in "OUS" else np.nan])
+                   for name, kind in kinds.items() if name not in ds.coords}
+        out.append(ds.assign_coords(missing) if missing else ds)
+    return out
 
 
 def _close_all(datasets: list[xr.Dataset]) -> None:
@@ -192,11 +223,38 @@ def _close_all(datasets: list[xr.Dataset]) -> None:
         ds.close()
 
 
-def _refuse_duplicate_ids(runs: list[xr.Dataset]) -> None:
+def _drop_duplicates(runs: list[xr.Dataset]) -> tuple[list[xr.Dataset], list[dict]]:
+    """Keep one file per trajectory (`datasets.identity.trajectory_key`): the one with the
+    most records (the first given on a tie). Returns the runs kept, in the order given, and
+    one ``{"trajectory", "kept", "dropped"}`` entry per trajectory held more than once.
+
+    Raises ValueError for two different trajectories under one run_id (copies edited by
+    hand?): the run index could not tell them apart."""
+    groups: dict[str, list[int]] = {}
+    for i, ds in enumerate(runs):
+        groups.setdefault(str(ds["trajectory"].values[0]), []).append(i)
+    keep, duplicates = set(), []
+    for trajectory, members in groups.items():
+        best = max(members, key=lambda i: (int(runs[i]["n_records"].values[0]), -i))
+        keep.add(best)
+        if len(members) > 1:
+            path = lambda i: str(runs[i]["path"].values[0])  # noqa: E731
+            duplicates.append({"trajectory": trajectory, "kept": path(best),
+                               "dropped": [path(i) for i in members if i != best]})
+    kept = [ds for i, ds in enumerate(runs) if i in keep]
     seen: dict[str, str] = {}
-    for ds in runs:
+    for ds in kept:
         run_id, path = str(ds["run_id"].values[0]), str(ds["path"].values[0])
         if run_id in seen:
             raise ValueError(f"cannot combine the runs: {seen[run_id]} and {path} have the "
-                             f"same run_id {run_id!r} (a copied file?)")
+                             f"same run_id {run_id!r} but different scenes or seeds")
         seen[run_id] = path
+    return kept, duplicates
+
+
+def _duplicates_message(duplicates: list[dict]) -> str:
+    n = sum(len(d["dropped"]) for d in duplicates)
+    parts = [f"{', '.join(d['dropped'])} repeat{'s' if len(d['dropped']) == 1 else ''} "
+             f"{d['kept']}" for d in duplicates]
+    return (f"counted {n} run file(s) once: same scene and seed (the same trajectory) as "
+            f"another file: " + "; ".join(parts))

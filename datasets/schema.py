@@ -1,4 +1,4 @@
-"""The run-dataset contract (schema version 1): dimensions, variables and attributes.
+"""The run-dataset contract (schema version 1.1): dimensions, variables and attributes.
 
 One table drives the writer, the validator and the reader, so the three cannot drift apart.
 Everything is in reduced units (MODEL.md): length = small-grain diameter, mass = mass of a
@@ -14,6 +14,16 @@ Layout of one run file::
                 per sample (time): mean_vx, mean_height_large, ...
                 profiles (time, layer): vx_layer, omega_layer, count_layer, ...
     events      event_time, event_step, event_kind, event_message (event)
+
+Versions (readers accept every 1.x file):
+
+- 1.0: ``event_message`` is a variable-length string.
+- 1.1: ``event_message`` is a fixed-length UTF-8 character array ``(event, event_chars)``
+  (netCDF-C/HDF5 crash when a file with variable-length strings is opened again while
+  another handle of it is open, closed and reopened; fixed-length text does not trigger
+  it); the global attribute ``scene_key`` (`datasets.identity`) is required, and a run
+  started from another run's state names it in ``parent_run_id``, ``parent_path`` and
+  ``parent_time``.
 """
 
 from __future__ import annotations
@@ -21,12 +31,15 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 SCHEMA_NAME = "chute-run"
-SCHEMA_VERSION = "1.0"
+SCHEMA_VERSION = "1.1"
 SCHEMA_MAJOR = 1
 CONVENTIONS = "CF-1.11"
 
 # Dimension names: the only place they are spelled.
 TIME, GRAIN, LAYER, NV, BASE, EVENT = "time", "grain", "layer", "nv", "base", "event"
+# Characters of one event message in the file (schema 1.1: fixed-length text; longer
+# messages are cut at a character boundary and end in TRUNCATION_MARK).
+EVENT_CHARS, EVENT_MESSAGE_BYTES, TRUNCATION_MARK = "event_chars", 512, " [...]"
 RUN = "run"  # added by the multi-run reader, never stored in a file
 
 # Species codes of the `species` variable.
@@ -64,7 +77,7 @@ COORD, STATIC, RECORD, EVENT_ROLE = "coord", "static", "record", "event"
 class Var:
     name: str
     dims: tuple[str, ...]
-    dtype: str  # numpy dtype string; "str" for variable-length strings
+    dtype: str  # numpy dtype string; "str" for text (fixed-length UTF-8 since 1.1)
     long_name: str
     role: str
     units: str | None = "1"
@@ -160,8 +173,13 @@ REQUIRED_ATTRS = (
     "Conventions", "title", "institution", "source", "history", "references", "comment",
     "schema_name", "schema_version", "run_id", "run_status", "seed", "scene_json",
     "software_version", "command_line", "date_created", "rotation", "height_reference",
-    "dt", "layer_width", "chute_length", "base_diameter", "base_spacing",
+    "dt", "layer_width", "chute_length", "base_diameter", "base_spacing", "scene_key",
 )
+
+# Required attributes that older minor versions of the schema did not have, with the
+# version that introduced them: a 1.0 file without `scene_key` is valid (readers compute
+# it from scene_json).
+REQUIRED_SINCE = {"scene_key": (1, 1)}
 
 # Prefix of the typed scene-parameter attributes: param_<section>_<key>, e.g.
 # param_protocol_beta_deg. Booleans are stored as int8 0/1 (netCDF has no bool).
@@ -211,7 +229,8 @@ DEFAULTED_ATTRS = ("title", "institution", "source", "references", "comment",
 
 # Further global attributes a caller may add (ACDD-style discovery metadata, provenance).
 OPTIONAL_ATTRS = ("summary", "keywords", "license", "creator_name", "creator_email",
-                  "project", "acknowledgement", "resumed_from", "date_modified")
+                  "project", "acknowledgement", "resumed_from", "date_modified",
+                  "parent_run_id", "parent_path", "parent_time")
 
 
 def parse_schema_version(text: str) -> tuple[int, int]:
@@ -225,6 +244,21 @@ def is_run_status(text: str) -> bool:
     return text in (RUN_STATUS_RUNNING, RUN_STATUS_COMPLETED, RUN_STATUS_INTERRUPTED) or (
         text == RUN_STATUS_FAILED_PREFIX or text.startswith(RUN_STATUS_FAILED_PREFIX + ": ")
     )
+
+
+def required_attrs(version: tuple[int, int]) -> tuple[str, ...]:
+    """The global attributes a file of schema `version` (major, minor) must carry."""
+    return tuple(a for a in REQUIRED_ATTRS if REQUIRED_SINCE.get(a, (0, 0)) <= version)
+
+
+def fit_event_message(message: str) -> str:
+    """`message` cut to at most `EVENT_MESSAGE_BYTES` bytes of UTF-8 (at a character
+    boundary, ending in `TRUNCATION_MARK` when cut)."""
+    data = str(message).encode("utf-8")
+    if len(data) <= EVENT_MESSAGE_BYTES:
+        return str(message)
+    room = EVENT_MESSAGE_BYTES - len(TRUNCATION_MARK.encode("utf-8"))
+    return data[:room].decode("utf-8", errors="ignore") + TRUNCATION_MARK
 
 
 def record_variables(*, rotation: bool, grain_fields: tuple[str, ...] | list[str]) -> list[Var]:

@@ -148,7 +148,8 @@ def _dataset_problems(ds: xr.Dataset) -> list[str]:
     if identity:
         return identity
     out: list[str] = []
-    missing = [a for a in schema.REQUIRED_ATTRS if a not in attrs]
+    version = schema.parse_schema_version(attrs["schema_version"])
+    missing = [a for a in schema.required_attrs(version) if a not in attrs]
     if missing:
         out.append(f"missing global attributes: {', '.join(missing)}")
     out += _attribute_value_problems(attrs)

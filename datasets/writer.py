@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import netCDF4
 import numpy as np
 
-from datasets import cf, schema
+from datasets import cf, identity, schema
 from datasets.fileio import fsync_dir
 
 PART_SUFFIX = ".part"
@@ -362,7 +362,7 @@ class RunWriter:
         self._ds["event_time"][i] = float(time)
         self._ds["event_step"][i] = int(step)
         self._ds["event_kind"][i] = schema.EVENT_KINDS[kind]
-        self._ds["event_message"][i] = str(message)
+        _write_message(self._ds["event_message"], i, str(message))
 
     def sync(self) -> None:
         """Flush everything written so far to disk (survives a crash of this process)."""
@@ -506,6 +506,11 @@ def _copy_prefix(source: pathlib.Path, tmp: pathlib.Path, n_records: int, n_even
                              f"fewer than the {n_records} and {n_events} asked for")
         layout = _layout_of(src)
         attrs = {k: src.getncattr(k) for k in src.ncattrs()}
+        # The copy is written in this version of the schema (a run begun by older
+        # software and resumed by this one): fixed-length event messages, a scene_key.
+        attrs["schema_version"] = schema.SCHEMA_VERSION
+        if "scene_key" not in attrs and isinstance(attrs.get("scene_json"), str):
+            attrs["scene_key"] = identity.scene_key(attrs["scene_json"])
         dst = netCDF4.Dataset(tmp, mode="w", format="NETCDF4")
         try:
             _define(dst, layout, attrs)
@@ -526,7 +531,7 @@ def _copy_prefix(source: pathlib.Path, tmp: pathlib.Path, n_records: int, n_even
                         dst[var.name][:] = src[var.name][:]
                 elif var.dtype == "str":
                     for i in range(rows):
-                        dst[var.name][i] = src[var.name][i]
+                        _write_message(dst[var.name], i, str(src[var.name][i]))
                 elif rows:
                     dst[var.name][:rows] = src[var.name][:rows]
             dst.sync()
@@ -632,6 +637,16 @@ def _did_you_mean(names, allowed) -> str:
     return f" (did you mean {', '.join(hints)}?)" if hints else ""
 
 
+def _write_message(var: netCDF4.Variable, i: int, message: str) -> None:
+    """Store one event message: fixed-length UTF-8 text (1.1), or a variable-length string
+    in a file begun by older software (1.0) and reopened to resume it."""
+    if var.dtype is str:
+        var[i] = message
+    else:
+        var[i] = np.array([schema.fit_event_message(message)],
+                          dtype=f"U{schema.EVENT_MESSAGE_BYTES}")
+
+
 def _as_array(name: str, value, shape: tuple, dtype) -> np.ndarray:
     """`value` as an array of `shape` and `dtype`; refuses floats for integer variables."""
     arr = np.asarray(value)
@@ -656,6 +671,11 @@ def _global_attributes(attrs: dict, layout: RunLayout) -> dict:
         problems.append(f"rotation = {attrs['rotation']!r} contradicts layout.rotation = "
                         f"{layout.rotation}")
     attrs.setdefault("rotation", layout.rotation)
+    if "scene_key" not in attrs and isinstance(attrs.get("scene_json"), str):
+        try:
+            attrs["scene_key"] = identity.scene_key(attrs["scene_json"])
+        except ValueError:
+            problems.append("scene_json is not valid JSON")
     defaults = cf.global_defaults()
     allowed = (set(schema.REQUIRED_ATTRS) | set(schema.OPTIONAL_ATTRS) | set(PROVENANCE_ATTRS)
                | set(defaults))
@@ -696,8 +716,16 @@ def _define(ds: netCDF4.Dataset, layout: RunLayout, global_attrs: dict) -> None:
     the header after data exist rewrites netCDF-3 files and fragments HDF5 ones)."""
     for dim in (schema.TIME, schema.GRAIN, schema.LAYER, schema.NV, schema.BASE, schema.EVENT):
         ds.createDimension(dim, layout.size(dim))
+    ds.createDimension(schema.EVENT_CHARS, schema.EVENT_MESSAGE_BYTES)
     for var in layout.variables:
-        dtype = str if var.dtype == "str" else np.dtype(var.dtype)
+        if var.dtype == "str":
+            # Fixed-length UTF-8 text (schema 1.1; see datasets.schema): readers decode it
+            # to strings by the _Encoding attribute.
+            v = ds.createVariable(var.name, "S1", (*var.dims, schema.EVENT_CHARS), zlib=False,
+                                  chunksizes=(_EVENT_CHUNK, schema.EVENT_MESSAGE_BYTES))
+            v.setncatts({**cf.variable_attributes(var), "_Encoding": "utf-8"})
+            continue
+        dtype = np.dtype(var.dtype)
         kwargs: dict = {}
         if var.dims and var.dims[0] == schema.TIME:
             per_record = [layout.size(d) for d in var.dims[1:]]
@@ -708,7 +736,7 @@ def _define(ds: netCDF4.Dataset, layout: RunLayout, global_attrs: dict) -> None:
         if var.role == schema.COORD:
             # CF: coordinates may not have missing values, so no _FillValue on them.
             kwargs["fill_value"] = False
-        elif dtype is not str and dtype.kind == "f":
+        elif dtype.kind == "f":
             # Unwritten entries (e.g. a profile that has no sample yet) read back as NaN.
             kwargs["fill_value"] = np.nan
         v = ds.createVariable(var.name, dtype, var.dims, zlib=False, **kwargs)

@@ -144,11 +144,12 @@ def test_error_bad_file_and_skip_bad(capsys, tmp_path, beta_runs):
     assert xr.open_dataset(tmp_path / "x.nc")["n"].max() == 1
 
 
-def test_error_runs_cannot_be_combined(capsys, tmp_path, beta_runs):
+def test_a_copied_run_counts_once(capsys, tmp_path, beta_runs):
     dup = tmp_path / "copy.nc"
     shutil.copy(beta_runs[0], dup)
-    rc, _, err = _run(capsys, "flow", beta_runs[0], dup)
-    assert rc == 2 and "cannot combine" in err
+    rc, _, err = _run(capsys, "flow", beta_runs[0], dup, "--out", tmp_path / "f.png")
+    assert rc == 0 and f"{dup} repeats {beta_runs[0]}" in err
+    assert xr.open_dataset(tmp_path / "f.nc")["n"].max() == 1
 
 
 def test_error_analysis_problems(capsys, tmp_path, norot_run, beta_runs):

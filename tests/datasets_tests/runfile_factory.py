@@ -44,6 +44,13 @@ def run_attrs(run_id: str = "run-0", **overrides) -> dict:
         "param_output_grain_fields": list(ALL_FIELDS),
     }
     attrs.update(overrides)
+    if "scene_json" not in overrides:  # the scene the parameters describe (see its key)
+        scene: dict = {"seed": attrs["seed"]}
+        for name, value in attrs.items():
+            if name.startswith(schema.PARAM_PREFIX):
+                section, _, key = name[len(schema.PARAM_PREFIX):].partition("_")
+                scene.setdefault(section, {})[key] = value
+        attrs["scene_json"] = json.dumps(scene, sort_keys=True)
     return attrs
 
 

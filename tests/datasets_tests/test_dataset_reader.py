@@ -12,7 +12,8 @@ import xarray as xr
 from runfile_factory import make_layout, run_attrs, write_run
 
 from datasets import schema
-from datasets.errors import RunFileError, SchemaError, SkippedFilesWarning
+from datasets.errors import (DuplicateRunsWarning, RunFileError, SchemaError,
+                             SkippedFilesWarning)
 from datasets.reader import open_run, open_runs
 
 
@@ -111,7 +112,7 @@ def test_open_runs_keeps_each_runs_parameters_and_data(tmp_path):
 
 
 def test_open_runs_pads_runs_of_different_length_size_and_kind(tmp_path):
-    attrs_b = run_attrs("run-b", rotation=False)
+    attrs_b = run_attrs("run-b", seed=8, rotation=False)
     del attrs_b["param_grains_d_large"]
     write_run(tmp_path / "a.nc", n_records=3)
     write_run(tmp_path / "b.nc", make_layout(rotation=False, n_grain=4, n_layer=6,
@@ -147,10 +148,25 @@ def test_bad_file_raises_or_is_skipped(tmp_path, run_file):
         open_runs([bad], skip_bad=True)
 
 
-def test_duplicate_run_ids_cannot_be_combined(tmp_path):
+def test_files_of_one_trajectory_count_once(tmp_path):
+    # A rerun or a copy (same scene and seed) does not block the folder: the file with the
+    # most records is kept, the others are named in a warning and in the attributes.
+    short = write_run(tmp_path / "a.nc", n_records=2)[0]
+    long_ = write_run(tmp_path / "b.nc", n_records=4)[0]
+    other = write_run(tmp_path / "c.nc", attrs=run_attrs("run-c", seed=8))[0]
+    with pytest.warns(DuplicateRunsWarning, match=f"{short} repeats {long_}"):
+        ds = open_runs(tmp_path / "*.nc")
+    with ds:
+        assert ds.path.values.tolist() == [str(long_), str(other)]
+        [dup] = json.loads(ds.attrs["duplicate_files"])
+        assert dup["kept"] == str(long_) and dup["dropped"] == [str(short)]
+        assert dup["trajectory"].endswith("/seed=7")
+
+
+def test_one_run_id_for_two_trajectories_is_refused(tmp_path):
     write_run(tmp_path / "a.nc")
-    write_run(tmp_path / "b.nc")
-    with pytest.raises(ValueError, match="same run_id 'run-0'.*copied"):
+    write_run(tmp_path / "b.nc", attrs=run_attrs(seed=9))
+    with pytest.raises(ValueError, match="same run_id 'run-0' but different scenes or seeds"):
         open_runs(tmp_path / "*.nc")
 
 
