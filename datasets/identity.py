@@ -124,11 +124,15 @@ def run_identity(attrs: Mapping) -> dict:
     parent = str(attrs.get("parent_run_id", "") or "")
     seed = attrs.get("seed")
     seed = seed.item() if hasattr(seed, "item") else seed
+    # Only a run that starts from its parent's state (parent_time set) is a realisation
+    # of that state; a rerun of a parent's scene (--from) is one of its seed.
+    from_state = parent and "parent_time" in attrs
     return {
         "run_id": str(attrs.get("run_id", "")),
         "scene_key": str(key),
-        "trajectory": trajectory_key(str(key), seed=seed, parent_run_id=parent,
-                                     parent_time=attrs.get("parent_time", 0.0)),
+        "trajectory": trajectory_key(str(key), seed=seed,
+                                     parent_run_id=parent if from_state else "",
+                                     parent_time=attrs.get("parent_time")),
         "parent_run_id": parent,
     }
 

@@ -21,9 +21,10 @@ Versions (readers accept every 1.x file):
 - 1.1: ``event_message`` is a fixed-length UTF-8 character array ``(event, event_chars)``
   (netCDF-C/HDF5 crash when a file with variable-length strings is opened again while
   another handle of it is open, closed and reopened; fixed-length text does not trigger
-  it); the global attribute ``scene_key`` (`datasets.identity`) is required, and a run
-  started from another run's state names it in ``parent_run_id``, ``parent_path`` and
-  ``parent_time``.
+  it); the global attribute ``scene_key`` (`datasets.identity`) is required. A run
+  derived from another run file names it in ``parent_run_id`` and ``parent_path``; one
+  that starts from that file's state at a time also has ``parent_time`` (a rerun of the
+  parent's scene from scratch has none).
 """
 
 from __future__ import annotations
