@@ -105,6 +105,10 @@ def time_window(ds: xr.Dataset, t_min: float | None = None, t_max: float | None 
         hi = "inf" if t_max is None else f"{t_max:g}"
         span = (f"{float(t.min()):g} .. {float(t.max()):g}" if t.size else "none")
         raise AnalysisError(f"no records in the time window [{lo}, {hi}] (records span {span})")
+    # A window is contiguous: as a slice, the reader reads only its records (dask fuses a
+    # slice into the read, not an index array).
+    if idx[-1] - idx[0] + 1 == idx.size:
+        return ds.isel({TIME: slice(int(idx[0]), int(idx[-1]) + 1)})
     return ds.isel({TIME: idx})
 
 

@@ -1,8 +1,11 @@
 """Lazy, validated reading of one run file or many (stacked along a new ``run`` dimension).
 
-Data come back as dask arrays with one chunk per variable (DATA.md: netCDF's on-disk
-chunks as dask chunks made 50 files 30,700 tasks and 4.8 s; whole-variable chunks 400
-tasks and 0.19 s). Pass ``chunks`` to choose otherwise.
+What each file holds comes from the run index (`datasets.runindex`: read once through h5py,
+remembered while the file is unchanged); the data stay in the files until a computation
+needs them, and then only the variables and records it uses are read
+(`datasets.stacking`). No file handle stays open between computations, and netCDF-C is
+not used to read, so opening the same files again while other datasets of them are open is
+safe (the netCDF4 engine crashes on that sequence for schema-1.0 files).
 """
 
 from __future__ import annotations
@@ -17,17 +20,12 @@ from collections.abc import Iterable
 import numpy as np
 import xarray as xr
 
-from datasets import identity, schema
-from datasets._files import open_dataset
+from datasets import identity, schema, stacking
 from datasets.errors import (DuplicateRunsWarning, RunFileError, SchemaError,
                              SkippedFilesWarning)
-from datasets.validate import identity_problems, problems
+from datasets.runindex import RunEntry, RunIndex
 
-__all__ = ["RunFileError", "expand_paths", "open_run", "open_runs"]
-
-# xarray: an integer for chunks means that many elements a chunk along every dimension;
-# -1 means the whole dimension, i.e. one chunk per variable.
-_WHOLE = -1
+__all__ = ["RunFileError", "expand_paths", "open_run", "open_runs", "run_coordinates"]
 
 # Run coordinates holding text; the rest are numbers (NaN when a file lacks the attribute).
 _TEXT_RUN_COORDINATES = frozenset({"run_status"})
@@ -35,7 +33,8 @@ _TEXT_RUN_COORDINATES = frozenset({"run_status"})
 _GLOB_CHARS = frozenset("*?[")
 
 
-def open_run(path: str | os.PathLike, *, validate: bool = True, chunks=None) -> xr.Dataset:
+def open_run(path: str | os.PathLike, *, validate: bool = True, chunks=None,
+             index: RunIndex | str | os.PathLike | bool | None = None) -> xr.Dataset:
     """Open one run file lazily.
 
     Parameters
@@ -44,32 +43,35 @@ def open_run(path: str | os.PathLike, *, validate: bool = True, chunks=None) -> 
         A run file; an unfinished ``NAME.nc.part`` is accepted (``run_status`` then says
         ``"running"``, or the run was killed).
     validate : bool, default True
-        Check the whole schema (`datasets.validate.problems`). Foreign files and newer
-        major schema versions are refused even when False.
-    chunks : dict or int, optional
-        Dask chunks; by default one chunk per variable.
+        Check the file against the schema (`datasets.validate.header_problems`: its
+        structure and values; ``python -m datasets.validate`` also checks every variable's
+        netCDF metadata). Foreign files and newer major schema versions are refused even
+        when False.
+    chunks : dict, optional
+        Dask chunks by dimension name; by default one chunk per variable.
+    index : RunIndex, folder, False or None
+        The run index to use (`datasets.runindex`); None: the default one, False: none.
 
     Returns
     -------
     xarray.Dataset
-        Dimensions ``time``, ``grain``, ``layer``, ``nv``, ``base``, ``event``; dask-backed.
+        Dimensions ``time``, ``grain``, ``layer``, ``nv``, ``base``, ``event``; dask-backed;
+        the file's global attributes.
 
     Raises
     ------
     RunFileError
-        If the file is missing, not netCDF, truncated or corrupt, foreign, of a newer
-        schema, or (with `validate`) breaks the schema -- then a `SchemaError` listing
-        every problem.
+        If the file is missing, not netCDF, truncated or corrupt, locked by its writer,
+        foreign, of a newer schema, or (with `validate`) breaks the schema -- then a
+        `SchemaError` listing every problem.
     """
-    ds = open_dataset(path, chunks=_WHOLE if chunks is None else chunks)
-    try:
-        found = problems(ds) if validate else identity_problems(ds.attrs)
-    except Exception as err:  # reading the small variables can still hit a corrupt chunk
-        ds.close()
-        raise RunFileError(path, f"cannot be read (truncated or corrupt file?): {err}") from err
-    if found:
-        ds.close()
-        raise SchemaError(path, found)
+    entry = _usable(_index(index).entries([path])[0], validate)
+    ds = stacking.stack([entry], [str(entry.attrs.get("run_id", ""))],
+                        chunks=_per_file(chunks)).isel({schema.RUN: 0}, drop=True)
+    # as xarray reads a file: dimensions without a coordinate variable have no index
+    ds = ds.drop_vars([schema.BASE, schema.EVENT], errors="ignore")
+    ds.attrs = dict(entry.attrs)
+    ds.encoding["source"] = os.fspath(path)
     return ds
 
 
@@ -96,7 +98,8 @@ def expand_paths(paths_or_globs) -> list[pathlib.Path]:
 
 
 def open_runs(paths_or_globs: str | os.PathLike | Iterable[str | os.PathLike], *,
-              skip_bad: bool = False, chunks=None) -> xr.Dataset:
+              skip_bad: bool = False, chunks=None,
+              index: RunIndex | str | os.PathLike | bool | None = None) -> xr.Dataset:
     """Open many run files lazily as one dataset with a leading ``run`` dimension.
 
     Parameters
@@ -107,18 +110,26 @@ def open_runs(paths_or_globs: str | os.PathLike | Iterable[str | os.PathLike], *
         Leave out files that cannot be opened or break the schema, warn
         (`SkippedFilesWarning`) and list them in ``attrs["skipped_files"]`` (JSON list of
         ``{"path", "reason"}``). If False the first bad file raises.
-    chunks : dict or int, optional
-        Dask chunks per file; by default one chunk per variable and file.
+    chunks : dict, optional
+        Dask chunks by dimension name (``run``: runs a chunk); by default whole
+        dimensions, and along ``run`` blocks of about 16 MB (a power of two of runs).
+    index : RunIndex, folder, False or None
+        The run index (`datasets.runindex`); None: the default one, False: none.
 
     Returns
     -------
     xarray.Dataset
         Every data variable gains a leading ``run`` dimension (the per-grain statics too,
-        since grains may differ between runs). The ``run`` index holds the ``run_id``s;
-        coordinates along ``run``: ``run_id``, ``path`` and the run parameters of
-        `schema.RUN_COORDINATES` (NaN, or "" for text, where a file lacks the attribute).
-        ``time``, ``grain``, ``layer``, ``base`` and ``event`` are outer-joined, so runs of
+        since grains may differ between runs). The ``run`` index holds the ``run_id``s.
+        Coordinates along ``run`` (`run_coordinates`): ``run_id``, ``scene_key``,
+        ``trajectory``, ``parent_run_id``, ``path``, ``n_records``, the parameters of
+        `schema.RUN_COORDINATES` and every scene parameter as ``section.key`` (NaN, or
+        "" for text, where a file lacks one). ``time`` and ``layer`` are the union of the
+        runs' own, ``grain``, ``base`` and ``event`` as long as the longest run: runs of
         different length or size are NaN-padded. Attributes equal in all runs are kept.
+        Files holding the same trajectory (`datasets.identity`: same scene and seed, e.g.
+        a rerun or a copy) count once: the one with the most records is kept, the others
+        are named in a `DuplicateRunsWarning` and in ``attrs["duplicate_files"]``.
 
     Raises
     ------
@@ -127,64 +138,36 @@ def open_runs(paths_or_globs: str | os.PathLike | Iterable[str | os.PathLike], *
     RunFileError
         For the first bad file (``skip_bad=False``), or when every file is bad.
     ValueError
-        If the runs cannot be combined (e.g. two files share a run_id).
+        If two different trajectories carry the same run_id.
     """
     paths = expand_paths(paths_or_globs)
-    opened: list[xr.Dataset] = []  # the files, closed together with the result
-    runs: list[xr.Dataset] = []
-    skipped: list[dict[str, str]] = []
-    try:
-        for path in paths:
-            try:
-                opened.append(open_run(path, chunks=chunks))
-                runs.append(_as_run(opened[-1], path))
-            except RunFileError as err:
-                if not skip_bad:
-                    raise
-                skipped.append({"path": os.fspath(path), "reason": err.reason})
-        if not runs:
-            raise RunFileError(paths[0], f"none of the {len(paths)} files is usable: "
-                                         + "; ".join(f"{s['path']}: {s['reason']}"
-                                                     for s in skipped))
-        runs, duplicates = _drop_duplicates(_common_run_coordinates(runs))
+    entries, skipped = [], []
+    for entry in _index(index).entries(paths):
         try:
-            # DATA.md, "Opening many runs lazily"; join="outer" pads runs of different
-            # length (or grain count) with NaN instead of refusing them.
-            combined = xr.combine_nested(
-                runs, concat_dim=schema.RUN, data_vars="minimal", coords="minimal",
-                compat="override", join="outer", combine_attrs="drop_conflicts")
-        except (ValueError, TypeError, KeyError) as err:
-            raise ValueError(f"cannot combine the runs {[os.fspath(p) for p in paths]}: "
-                             f"{err}") from err
-    except BaseException:
-        _close_all(opened)
-        raise
-    combined.set_close(lambda: _close_all(opened))
+            entries.append(_usable(entry, validate=True))
+        except RunFileError as err:
+            if not skip_bad:
+                raise
+            skipped.append({"path": entry.path, "reason": err.reason})
+    if not entries:
+        raise RunFileError(paths[0], f"none of the {len(paths)} files is usable: "
+                                     + "; ".join(f"{s['path']}: {s['reason']}" for s in skipped))
+    coords = [run_coordinates(e.attrs, e.path, {schema.TIME: e.n_records}) for e in entries]
+    keep, duplicates = _one_per_trajectory(coords)
+    entries, coords = [entries[i] for i in keep], [coords[i] for i in keep]
+    ds = stacking.stack(entries, [c["run_id"] for c in coords], chunks=chunks)
+    ds = ds.assign_coords(_along_run(coords))
+    ds.attrs = _common_attrs([e.attrs for e in entries])
     if duplicates:
-        combined.attrs["duplicate_files"] = json.dumps(duplicates)
+        ds.attrs["duplicate_files"] = json.dumps(duplicates)
         warnings.warn(_duplicates_message(duplicates), DuplicateRunsWarning, stacklevel=2)
     if skipped:
-        combined.attrs["skipped_files"] = json.dumps(skipped)
+        ds.attrs["skipped_files"] = json.dumps(skipped)
         warnings.warn(f"skipped {len(skipped)} bad run file(s): "
                       + "; ".join(f"{s['path']} ({s['reason'].splitlines()[0]})"
                                   for s in skipped),
                       SkippedFilesWarning, stacklevel=2)
-    return combined
-
-
-def _as_run(ds: xr.Dataset, path: pathlib.Path) -> xr.Dataset:
-    """One file as a one-run slice: index the unindexed dimensions, add the ``run`` dim,
-    lift the run parameters from attributes to coordinates along ``run``."""
-    # Without an index, base and event (whose lengths differ between runs) could not be
-    # outer-joined.
-    ds = ds.assign_coords({dim: np.arange(ds.sizes[dim]) for dim in (schema.BASE, schema.EVENT)
-                           if dim in ds.sizes and dim not in ds.coords})
-    # The run parameters must become coordinates: left as attributes, combine_attrs would
-    # keep one value for all runs, or none (DATA.md).
-    run = ds.expand_dims({schema.RUN: [str(ds.attrs["run_id"])]})
-    coords = {name: (schema.RUN, [value])
-              for name, value in run_coordinates(ds.attrs, path, ds.sizes).items()}
-    return run.assign_coords(coords)
+    return ds
 
 
 def run_coordinates(attrs: dict, path, sizes) -> dict:
@@ -202,54 +185,86 @@ def run_coordinates(attrs: dict, path, sizes) -> dict:
     return out
 
 
-def _common_run_coordinates(runs: list[xr.Dataset]) -> list[xr.Dataset]:
-    """Give every run the run coordinates any run has (a scene parameter newer software
-    added, say): NaN for numbers, "" for text where a file lacks one."""
-    kinds: dict[str, str] = {}
-    for ds in runs:
-        for name, c in ds.coords.items():
-            if c.dims == (schema.RUN,) and name != schema.RUN:
-                kinds.setdefault(name, c.dtype.kind)
-    out = []
-    for ds in runs:
-        missing = {name: (schema.RUN, ["" if kind in "OUS" else np.nan])
-                   for name, kind in kinds.items() if name not in ds.coords}
-        out.append(ds.assign_coords(missing) if missing else ds)
+# --- helpers --------------------------------------------------------------------------
+
+
+def _index(index) -> RunIndex:
+    return index if isinstance(index, RunIndex) else RunIndex(index)
+
+
+def _per_file(chunks):
+    if chunks is None or isinstance(chunks, dict):
+        return chunks
+    raise TypeError(f"chunks = {chunks!r}: give a dict of dimension name -> chunk length")
+
+
+def _usable(entry: RunEntry, validate: bool) -> RunEntry:
+    """`entry` if the file can be read (and, with `validate`, obeys the schema)."""
+    if entry.error:
+        raise RunFileError(entry.path, entry.error)
+    found = entry.problems if validate else [
+        p for p in entry.problems if p.startswith(("not a chute run file", "schema_version"))]
+    if found:
+        raise SchemaError(entry.path, found)
+    return entry
+
+
+def _along_run(coords: list[dict]) -> dict:
+    """Per-run scalars -> coordinates along ``run``; a name some runs lack gets NaN (or
+    "" for text) there (a scene parameter that newer software added, say)."""
+    names = list(dict.fromkeys(n for c in coords for n in c))
+    out = {}
+    for name in names:
+        values = [c.get(name) for c in coords]
+        text = any(isinstance(v, str) for v in values)
+        fill = "" if text else np.nan
+        column = [fill if v is None else (str(v) if text else v) for v in values]
+        out[name] = (schema.RUN, np.asarray(column, dtype=object if text else None))
     return out
 
 
-def _close_all(datasets: list[xr.Dataset]) -> None:
-    for ds in datasets:
-        ds.close()
+def _common_attrs(all_attrs: list[dict]) -> dict:
+    """The global attributes with one value in every run (xarray's drop_conflicts)."""
+    first = all_attrs[0]
+    out = {}
+    for key, value in first.items():
+        if all(key in a and _same(a[key], value) for a in all_attrs[1:]):
+            out[key] = value
+    return out
 
 
-def _drop_duplicates(runs: list[xr.Dataset]) -> tuple[list[xr.Dataset], list[dict]]:
-    """Keep one file per trajectory (`datasets.identity.trajectory_key`): the one with the
-    most records (the first given on a tie). Returns the runs kept, in the order given, and
-    one ``{"trajectory", "kept", "dropped"}`` entry per trajectory held more than once.
+def _same(a, b) -> bool:
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return np.array_equal(np.asarray(a), np.asarray(b))
+    return a == b or (isinstance(a, float) and isinstance(b, float) and a != a and b != b)
+
+
+def _one_per_trajectory(coords: list[dict]) -> tuple[list[int], list[dict]]:
+    """Indices of the runs to keep, one per trajectory (`datasets.identity`): the one with
+    the most records, the first given on a tie; and one ``{"trajectory", "kept",
+    "dropped"}`` entry per trajectory held more than once.
 
     Raises ValueError for two different trajectories under one run_id (copies edited by
     hand?): the run index could not tell them apart."""
     groups: dict[str, list[int]] = {}
-    for i, ds in enumerate(runs):
-        groups.setdefault(str(ds["trajectory"].values[0]), []).append(i)
-    keep, duplicates = set(), []
+    for i, c in enumerate(coords):
+        groups.setdefault(c["trajectory"], []).append(i)
+    keep, duplicates = [], []
     for trajectory, members in groups.items():
-        best = max(members, key=lambda i: (int(runs[i]["n_records"].values[0]), -i))
-        keep.add(best)
+        best = max(members, key=lambda i: (coords[i]["n_records"], -i))
+        keep.append(best)
         if len(members) > 1:
-            path = lambda i: str(runs[i]["path"].values[0])  # noqa: E731
-            duplicates.append({"trajectory": trajectory, "kept": path(best),
-                               "dropped": [path(i) for i in members if i != best]})
-    kept = [ds for i, ds in enumerate(runs) if i in keep]
+            duplicates.append({"trajectory": trajectory, "kept": coords[best]["path"],
+                               "dropped": [coords[i]["path"] for i in members if i != best]})
+    keep.sort()
     seen: dict[str, str] = {}
-    for ds in kept:
-        run_id, path = str(ds["run_id"].values[0]), str(ds["path"].values[0])
+    for i in keep:
+        run_id, path = coords[i]["run_id"], coords[i]["path"]
         if run_id in seen:
             raise ValueError(f"cannot combine the runs: {seen[run_id]} and {path} have the "
                              f"same run_id {run_id!r} but different scenes or seeds")
         seen[run_id] = path
-    return kept, duplicates
+    return keep, duplicates
 
 
 def _duplicates_message(duplicates: list[dict]) -> str:

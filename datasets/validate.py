@@ -28,7 +28,8 @@ from datasets import schema
 from datasets._files import open_dataset
 from datasets.errors import RunFileError, SchemaError
 
-__all__ = ["SchemaError", "check", "identity_problems", "problems", "safe_problems"]
+__all__ = ["SchemaError", "check", "header_problems", "identity_problems", "problems",
+           "safe_problems"]
 
 _IN_MEMORY = "<dataset>"
 
@@ -143,10 +144,40 @@ def safe_problems(path: str | os.PathLike, timeout: float = 30) -> list[str]:
 
 
 def _dataset_problems(ds: xr.Dataset) -> list[str]:
-    attrs = ds.attrs
+    found, expected = _content_problems(ds.attrs, [str(n) for n in ds.variables])
+    if expected is None:
+        return found
+    for var in expected:
+        if var.name in ds.variables:
+            found += _variable_problems(ds[var.name], var)
+    if schema.NV in ds.sizes and ds.sizes[schema.NV] != 2:
+        found.append(f"dimension {schema.NV} has length {ds.sizes[schema.NV]}, expected 2")
+    return found + _value_problems(_read_checked_values(ds))
+
+
+def header_problems(header, values: dict[str, np.ndarray]) -> list[str]:
+    """The checks of `problems` that need no netCDF metadata, on a file read through h5py
+    (`datasets.h5files.Header`, with the `VALUE_CHECKED` variables in `values`): identity
+    and version, required attributes and their values, which variables exist, their
+    stored types and sizes, and the values of the small variables. The units, long names
+    and flag attributes of each variable are `problems`' alone (the run-file readers use
+    this check; ``python -m datasets.validate`` makes the whole one)."""
+    found, expected = _content_problems(header.attrs, list(header.shapes))
+    if expected is None:
+        return found
+    for var in expected:
+        if var.name in header.shapes:
+            found += _stored_problems(var, header.shapes[var.name], header.dtypes[var.name],
+                                      header.sizes)
+    return found + _value_problems(values)
+
+
+def _content_problems(attrs: dict, variables: list[str]) -> tuple[list[str], list | None]:
+    """Problems of the attributes and of the set of variables; with the variables the file
+    must hold (None when the file is foreign or of another major version)."""
     identity = identity_problems(attrs)
     if identity:
-        return identity
+        return identity, None
     out: list[str] = []
     version = schema.parse_schema_version(attrs["schema_version"])
     missing = [a for a in schema.required_attrs(version) if a not in attrs]
@@ -157,24 +188,38 @@ def _dataset_problems(ds: xr.Dataset) -> list[str]:
     if "rotation" in attrs:
         rotation = bool(attrs["rotation"])
     else:  # reported above; guess from the content so the variable checks stay useful
-        rotation = "omega_layer" in ds.variables
-    fields = [f for f in schema.GRAIN_FIELDS if f in ds.variables]
+        rotation = "omega_layer" in variables
+    fields = [f for f in schema.GRAIN_FIELDS if f in variables]
     expected = schema.expected_variables(rotation=rotation, grain_fields=fields)
     names = {v.name for v in expected}
-    absent = [v.name for v in expected if v.name not in ds.variables]
-    extra = sorted(str(n) for n in ds.variables if n not in names)
+    absent = [v.name for v in expected if v.name not in variables]
+    extra = sorted(n for n in variables if n not in names)
     if absent:
         out.append(f"missing variables: {', '.join(absent)}")
     if extra:
         why = " (rotation is off)" if not rotation and {"omega"} & set(extra) else ""
         out.append(f"unexpected variables: {', '.join(extra)}{why}")
-    for var in expected:
-        if var.name in ds.variables:
-            out += _variable_problems(ds[var.name], var)
-    if schema.NV in ds.sizes and ds.sizes[schema.NV] != 2:
-        out.append(f"dimension {schema.NV} has length {ds.sizes[schema.NV]}, expected 2")
-    out += _value_problems(ds)
-    return out
+    return out, expected
+
+
+def _stored_problems(var: schema.Var, shape: tuple, dtype: np.dtype, sizes: dict) -> list[str]:
+    """Type and size of one variable as HDF5 stores it."""
+    name = var.name
+    if var.dtype == "str":
+        # 1.0: variable-length strings (h5py: object); 1.1: characters along event_chars
+        fixed = dtype.kind == "S" and dtype.itemsize == 1 and len(shape) == len(var.dims) + 1
+        if not (fixed or (dtype.kind == "O" and len(shape) == len(var.dims))):
+            return [f"{name}: stored as {dtype} {shape}, expected text"]
+        shape = shape[:len(var.dims)]
+    elif dtype != np.dtype(var.dtype):
+        return [f"{name}: dtype {dtype}, expected {np.dtype(var.dtype)}"]
+    if len(shape) != len(var.dims):
+        return [f"{name}: {len(shape)} dimensions, expected {var.dims}"]
+    # Along the unlimited dimensions a variable may be shorter (a record cut short by a
+    # crash): readers pad it, as netCDF does.
+    wrong = [f"{d} = {n} (the file's {d} has {sizes.get(d)})" for d, n in zip(var.dims, shape)
+             if d not in (schema.TIME, schema.EVENT) and n != sizes.get(d)]
+    return [f"{name}: size {', '.join(wrong)}"] if wrong else []
 
 
 def _attribute_value_problems(attrs: dict) -> list[str]:
@@ -229,26 +274,25 @@ def _show(value) -> str:
 
 
 # The variables whose values (not only their metadata) are checked; all small.
-_VALUE_CHECKED = (schema.TIME, "step", "species", "event_kind", "diameter", "mass",
-                  "layer_bounds", schema.LAYER)
+VALUE_CHECKED = (schema.TIME, "step", "species", "event_kind", "diameter", "mass",
+                 "layer_bounds", schema.LAYER)
 
 
 def _read_checked_values(ds: xr.Dataset) -> dict[str, np.ndarray]:
-    """The `_VALUE_CHECKED` variables present in `ds`, read in one pass.
+    """The `VALUE_CHECKED` variables present in `ds`, read in one pass.
 
     One synchronous dask compute for all of them instead of one threaded compute each:
     on a dask-backed file the per-compute overhead (~7 ms here) dominated opening many
     small runs (eight computes a file, 100 files: 6 s of the 16 s it took)."""
-    names = [n for n in _VALUE_CHECKED if n in ds.variables]
+    names = [n for n in VALUE_CHECKED if n in ds.variables]
     arrays = [ds.variables[n].data for n in names]
     if any(is_dask_collection(a) for a in arrays):
         arrays = dask.compute(*arrays, scheduler="synchronous")
     return {n: np.asarray(a) for n, a in zip(names, arrays)}
 
 
-def _value_problems(ds: xr.Dataset) -> list[str]:
+def _value_problems(values: dict[str, np.ndarray]) -> list[str]:
     out = []
-    values = _read_checked_values(ds)
     time = values.get(schema.TIME)
     if time is not None and time.dtype.kind == "f" and time.size:
         if not np.all(np.isfinite(time)):

@@ -7,10 +7,12 @@ import ast
 import pathlib
 
 import dask.array as da
+import numpy as np
 import pytest
 
 import analysis
 from analysis import fits, profiles, segregation, synthetic
+from datasets import stacking
 
 ANALYSIS_DIR = pathlib.Path(analysis.__file__).parent
 
@@ -22,9 +24,23 @@ def _is_lazy(ds):
 
 
 def _source_variables(arr) -> set[str]:
-    """File variables a dask array reads (xarray names its loads open_dataset-<var>-<token>)."""
+    """File variables a dask array reads (the reader names its layers read-<var>-<token>)."""
     names = {k[0] if isinstance(k, tuple) else k for k in dict(arr.__dask_graph__())}
-    return {n.split("-")[1] for n in names if n.startswith("open_dataset-")}
+    return {n.split("-")[1] for n in names if n.startswith("read-")}
+
+
+@pytest.fixture
+def reads(monkeypatch):
+    """Every (file, variable, record indices) the reader reads from disk."""
+    log = []
+    original = stacking._read
+
+    def logged(f, name, local):
+        log.append((f.filename, name, tuple(local[0].tolist()) if local else ()))
+        return original(f, name, local)
+
+    monkeypatch.setattr(stacking, "_read", logged)
+    return log
 
 
 def test_results_are_dask_backed_before_compute(opened, beta_runs):
@@ -47,25 +63,56 @@ def test_results_are_dask_backed_before_compute(opened, beta_runs):
         "mean_height_large", "mean_downstream_distance"}
 
 
-def test_opening_100_small_runs_builds_a_small_graph(opened, tmp_path):
-    # The cost of opening many runs is measured in scripts/bench_analysis_memory.py, not
-    # timed here; what is tested is the structure behind it: a graph whose size per run is
-    # a small constant (one chunk per variable and file; DATA.md: netCDF's own chunks as
-    # dask chunks made 50 files 30,700 tasks), reading only the layer variables. 40 records
-    # span three of the writer's on-disk chunks (16 records), so a reader that took those
-    # as dask chunks would fail both bounds (8,674 tasks, 3 blocks a run).
-    runs = synthetic.ensemble(100, n_small=10, n_large=1, n_time=40, n_layer=8, surface=6.0,
-                              grain_fields=("x", "y"))
+def test_a_profile_reads_its_variables_and_window_only(opened, beta_runs, reads):
+    ds = opened.runs(beta_runs)
+    t = ds["time"].to_numpy()
+    profiles.velocity_profile(ds, t_min=float(t[-5])).compute()
+    # the layer bounds of one run label the result
+    assert [path for path, name, _ in reads if name == "layer_bounds"] == [str(beta_runs[0])]
+    data = [r for r in reads if r[1] != "layer_bounds"]
+    assert {name for _, name, _ in data} == {"vx_layer", "count_layer", "profile_steps"}
+    assert {path for path, _, _ in data} == {str(p) for p in beta_runs}
+    # the records before the window stay on disk (dask fuses the window into the read of
+    # a variable used once; count_layer, used twice, is read whole)
+    window = tuple(range(t.size - 5, t.size))
+    assert {rec for _, name, rec in data if name != "count_layer"} == {window}
+
+
+def test_the_graph_does_not_grow_with_the_number_of_runs(opened, tmp_path, reads):
+    # The cost of opening many runs is measured in scripts/bench_analysis_scale.py, not
+    # timed here; what is tested is the structure behind it: each variable is one dask
+    # array chunked along `run` in blocks of megabytes, so a profile over 100 runs is the
+    # same small graph as over 10 (one chunk per file and variable made 1000 base runs a
+    # graph of tens of thousands of tasks). 40 records span three of the writer's on-disk
+    # chunks (16 records): they are not dask chunks either.
+    kw = dict(n_small=10, n_large=1, n_time=40, n_layer=8, surface=6.0, grain_fields=("x", "y"))
+    tasks = {}
+    for n in (10, 100):
+        folder = tmp_path / f"n{n}"
+        synthetic.write_runs(folder, synthetic.ensemble(n, **kw))
+        ds = opened.runs(str(folder / "*.nc"))
+        prof = profiles.velocity_profile(ds)
+        assert ds.sizes["run"] == n and _is_lazy(prof)
+        assert ds["vx_layer"].data.numblocks == (1, 1, 1)
+        tasks[n] = len(prof["avg"].data.__dask_graph__())
+        reads.clear()
+        prof.compute()
+        # one read of each of the three variables from each file (and the layer bounds
+        # of the first run)
+        assert len(reads) == 3 * n + 1
+    assert tasks[100] == tasks[10] < 100, tasks
+
+
+def test_runs_are_chunked_in_blocks_of_megabytes(opened, tmp_path):
+    runs = synthetic.ensemble(8, n_small=2000, n_large=20, n_time=50, n_layer=4,
+                              grain_fields=("x",))
     synthetic.write_runs(tmp_path, runs)
     ds = opened.runs(str(tmp_path / "*.nc"))
-    prof = profiles.velocity_profile(ds)
-    assert ds.sizes["run"] == 100 and _is_lazy(prof)
-    n_tasks = len(prof["avg"].data.__dask_graph__())
-    assert n_tasks <= 50 * 100, f"{n_tasks} tasks for 100 runs (> 50 a run)"
-    # Each layer variable is one chunk per run.
-    assert ds["vx_layer"].data.numblocks[0] == 100
-    assert all(n == 1 for n in ds["vx_layer"].data.numblocks[1:])
-    assert _source_variables(prof["avg"].data) == {"vx_layer", "count_layer", "profile_steps"}
+    # x is 0.8 MB a run: 8 runs fit one 16 MB block; the (run, time) series too
+    assert ds["x"].data.chunks[0] == (8,) and ds["mean_vx"].data.chunks[0] == (8,)
+    one = opened.runs(str(tmp_path / "*.nc"), chunks={"run": 2})
+    assert one["x"].data.chunks[0] == (2, 2, 2, 2)
+    np.testing.assert_array_equal(one["x"].values, ds["x"].values)
 
 
 def _imports(path: pathlib.Path) -> set[str]:

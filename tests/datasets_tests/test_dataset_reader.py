@@ -11,7 +11,7 @@ import pytest
 import xarray as xr
 from runfile_factory import make_layout, run_attrs, write_run
 
-from datasets import schema
+from datasets import schema, validate
 from datasets.errors import (DuplicateRunsWarning, RunFileError, SchemaError,
                              SkippedFilesWarning)
 from datasets.reader import open_run, open_runs
@@ -80,9 +80,12 @@ def test_invalid_file_raises_schema_error(tmp_path, run_file):
     with netCDF4.Dataset(run_file, "a") as nc:
         nc["mean_vx"].units = "m/s"
         nc.delncattr("seed")
+    # The readers check structure and values; the variables' netCDF metadata (units) is
+    # the full validator's (it costs 9 ms a file to read).
     with pytest.raises(SchemaError) as err:
         open_run(run_file)
-    assert len(err.value.problems) == 2
+    assert err.value.problems == ["missing global attributes: seed"]
+    assert len(validate.problems(run_file)) == 2
     with open_run(run_file, validate=False) as ds:
         assert "mean_vx" in ds
 
