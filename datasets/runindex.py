@@ -32,6 +32,9 @@ from datasets.validate import VALUE_CHECKED, header_problems, identity_problems
 
 INDEX_VERSION = 1
 ENV_VAR = "CHUTE_RUN_INDEX"
+# Files to read afresh from which child processes pay (about 0.5 s to start one, against
+# 10-14 ms a file).
+PARALLEL_MIN = 256
 
 LOCKED_REASON = ("is locked by a process writing it (a run in progress?); wait for it, or "
                  "read the records synced so far with the environment variable "
@@ -163,36 +166,61 @@ class RunIndex:
     directory : path, False or None
         Where the index files live; None: `default_directory`; False: no index (every
         entry read afresh, nothing written).
+    workers : int, optional
+        Child processes that read many stale entries at once (default: the cores, at
+        most 4; 1: read in this process).
     """
 
-    def __init__(self, directory: str | os.PathLike | None | bool = None):
+    def __init__(self, directory: str | os.PathLike | None | bool = None, *,
+                 workers: int | None = None):
         self.directory = (None if directory is False else
                           default_directory() if directory is None else pathlib.Path(directory))
+        self.workers = min(os.cpu_count() or 1, 4) if workers is None else int(workers)
         self._folders: dict[str, dict] = {}  # absolute folder -> {name: entry json}
         self._dirty: set[str] = set()
         self.read_afresh = 0  # entries read from their files by this index (for tests)
 
     def entries(self, paths) -> list[RunEntry]:
-        """The entry of every path, from the index where it is current."""
-        out = [self.entry(p) for p in paths]
+        """The entry of every path, from the index where it is current. Many files to read
+        afresh (a first open of a large study) are read by `workers` child processes."""
+        paths = [os.fspath(p) for p in paths]
+        known = {p: self._known(p) for p in paths}
+        stale = [p for p, e in known.items() if e is None]
+        fresh = {}
+        if len(stale) >= PARALLEL_MIN and self.workers > 1:
+            fresh = {e.path: e for e in read_entries_in_children(stale, self.workers)}
+        for path in stale:
+            known[path] = fresh.get(path) or read_entry(path)
+            self._remember(known[path])
         self.save()
-        return out
+        return [known[p] for p in paths]
 
     def entry(self, path: str | os.PathLike) -> RunEntry:
+        """The entry of one path (remembered, but the index file is written by `save`)."""
         path = os.fspath(path)
+        entry = self._known(path)
+        if entry is None:
+            entry = read_entry(path)
+            self._remember(entry)
+        return entry
+
+    def _known(self, path: str) -> RunEntry | None:
         folder, name = os.path.split(os.path.abspath(path))
         stamp = file_stamp(path)
         known = self._folder(folder).get(name) if stamp else None
         if known is not None and known.get("stamp") == stamp:
             return RunEntry.from_json(path, known)
-        entry = read_entry(path)
+        return None
+
+    def _remember(self, entry: RunEntry) -> None:
         self.read_afresh += 1
-        # A lock is a passing state, and a missing file has nothing to remember.
-        if self.directory is not None and stamp and entry.error != LOCKED_REASON \
-                and entry.stamp == file_stamp(path):
+        folder, name = os.path.split(os.path.abspath(entry.path))
+        # A lock is a passing state, and a file that changed while it was read (or is
+        # gone) has nothing to remember.
+        if self.directory is not None and entry.stamp and entry.error != LOCKED_REASON \
+                and entry.stamp == file_stamp(entry.path):
             self._folder(folder)[name] = entry.to_json()
             self._dirty.add(folder)
-        return entry
 
     def save(self) -> None:
         """Write the index files of the folders whose entries changed (atomically)."""
@@ -226,3 +254,45 @@ class RunIndex:
                     entries = {}
             self._folders[folder] = entries
         return self._folders[folder]
+
+
+# --- reading many entries in child processes -------------------------------------------
+
+
+def read_entries_in_children(paths: list[str], workers: int) -> list[RunEntry]:
+    """`read_entry` of every path, shared among `workers` child processes
+    (``python -m datasets.runindex``: no multiprocessing, so no re-import of the caller's
+    main module). A child that fails leaves its files to be read here."""
+    import subprocess
+    import sys
+
+    root = str(pathlib.Path(__file__).resolve().parent.parent)
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
+    shares = [paths[i::workers] for i in range(workers)]
+    procs = [subprocess.Popen([sys.executable, "-m", "datasets.runindex", *share], env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+             for share in shares if share]
+    out = []
+    for proc in procs:
+        stdout, _ = proc.communicate()
+        if proc.returncode != 0:
+            continue
+        for line in stdout.splitlines():
+            data = json.loads(line)
+            out.append(RunEntry.from_json(data.pop("path"), data))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m datasets.runindex PATH...``: one JSON entry a line (for
+    `read_entries_in_children`)."""
+    import sys
+
+    for path in (sys.argv[1:] if argv is None else argv):
+        print(json.dumps({"path": path, **read_entry(path).to_json()}))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -88,17 +88,59 @@ class StackedVariable:
         """Fill `out` (the combined cells `wanted` along each dim) from one file."""
         local, targets = [], []
         for axis, (dim, cells) in enumerate(zip(self.dims, wanted)):
-            inverse = np.full(self.shape[axis + 1], -1)   # combined cell -> own entry
-            inverse[self.positions[dim][run]] = np.arange(self.positions[dim][run].size)
-            own = inverse[cells]
+            own_positions = self.positions[dim][run]
+            n = self.shape[axis + 1]
+            if own_positions.size == n and (n == 0 or own_positions[-1] == n - 1):
+                own = cells  # the run has every cell of this dimension (the common case)
+            else:
+                inverse = np.full(n, -1)   # combined cell -> own entry
+                inverse[own_positions] = np.arange(own_positions.size)
+                own = inverse[cells]
             keep = np.flatnonzero(own >= 0)
             if keep.size == 0:
                 return
             local.append(own[keep])
             targets.append(keep)
+        ranges = [_as_range(ix) for ix in local]
+        if all(r is not None for r in ranges) and self.dtype.kind != "O":
+            block = _read_block(self.paths[run], self.name, ranges)
+            if block is not None:
+                out[np.ix_(*targets)] = block
+                return
         with h5py.File(self.paths[run], "r") as f:
             values = _read(f, self.name, local)
         out[np.ix_(*targets)] = values
+
+
+def _as_range(ix: np.ndarray) -> tuple[int, int] | None:
+    """(start, count) if `ix` is a run of consecutive indices, else None."""
+    if ix.size and ix[-1] - ix[0] + 1 == ix.size and (ix.size < 3 or np.all(np.diff(ix) == 1)):
+        return int(ix[0]), int(ix.size)
+    return None
+
+
+def _read_block(path: str, name: str, ranges: list[tuple[int, int]]) -> np.ndarray | None:
+    """A hyperslab of one numeric variable through h5py's low-level API (a third cheaper
+    than ``File(path)[name][slices]``, which matters at thousands of reads); None when the
+    file holds fewer rows than asked (then `_read` pads them)."""
+    fapl = h5py.h5p.create(h5py.h5p.FILE_ACCESS)
+    fapl.set_fclose_degree(h5py.h5f.CLOSE_STRONG)
+    fid = h5py.h5f.open(path.encode(), h5py.h5f.ACC_RDONLY, fapl=fapl)
+    try:
+        dset = h5py.h5d.open(fid, name.encode())
+        space = dset.get_space()
+        stored = space.shape
+        if any(start + count > n for (start, count), n in zip(ranges, stored)):
+            return None
+        starts = tuple(r[0] for r in ranges) + (0,) * (len(stored) - len(ranges))
+        counts = tuple(r[1] for r in ranges) + tuple(stored[len(ranges):])
+        block = np.empty(counts, dtype=dset.dtype)
+        if block.size:
+            space.select_hyperslab(starts, counts)
+            dset.read(h5py.h5s.create_simple(counts), space, block)
+        return block
+    finally:
+        fid.close()
 
 
 def _read(f: h5py.File, name: str, local: list[np.ndarray]) -> np.ndarray:

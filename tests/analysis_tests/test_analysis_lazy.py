@@ -33,13 +33,19 @@ def _source_variables(arr) -> set[str]:
 def reads(monkeypatch):
     """Every (file, variable, record indices) the reader reads from disk."""
     log = []
-    original = stacking._read
+    general, block = stacking._read, stacking._read_block
 
     def logged(f, name, local):
         log.append((f.filename, name, tuple(local[0].tolist()) if local else ()))
-        return original(f, name, local)
+        return general(f, name, local)
+
+    def logged_block(path, name, ranges):
+        start, count = ranges[0]
+        log.append((path, name, tuple(range(start, start + count))))
+        return block(path, name, ranges)
 
     monkeypatch.setattr(stacking, "_read", logged)
+    monkeypatch.setattr(stacking, "_read_block", logged_block)
     return log
 
 

@@ -57,3 +57,22 @@ def test_bad_files_are_remembered_with_their_reason(tmp_path):
     assert "cannot be read" in entry.error
     again = RunIndex(folder)
     assert again.entries([bad])[0].error == entry.error and again.read_afresh == 0
+
+
+def test_many_files_are_read_by_child_processes_alike(tmp_path, monkeypatch):
+    from datasets import runindex
+
+    paths = [write_run(tmp_path / f"r{i}.nc", seed=i, attrs=run_attrs(f"r{i}", seed=i))[0]
+             for i in range(4)]
+    (tmp_path / "bad.nc").write_bytes(b"junk")
+    paths.append(tmp_path / "bad.nc")
+    monkeypatch.setattr(runindex, "PARALLEL_MIN", 2)
+    from_children = []
+    original = runindex.read_entries_in_children
+    monkeypatch.setattr(runindex, "read_entries_in_children",
+                        lambda *a: from_children.extend(original(*a)) or from_children)
+    by_children = RunIndex(False, workers=2).entries(paths)
+    assert len(from_children) == len(paths)  # every entry came from a child
+    here = RunIndex(False, workers=1).entries(paths)
+    assert [e.to_json() for e in by_children] == [e.to_json() for e in here]
+    assert here[-1].error.startswith("not a netCDF file")
