@@ -88,7 +88,7 @@ class RunEntry:
                 "shapes": {k: list(v) for k, v in self.shapes.items()},
                 "dtypes": {k: np.dtype(v).str if np.dtype(v).kind != "O" else "O"
                            for k, v in self.dtypes.items()},
-                "sizes": self.sizes, "time": self.time.tolist(), "layer": self.layer.tolist(),
+                "sizes": self.sizes, "time": _compact(self.time), "layer": _compact(self.layer),
                 "problems": self.problems}
 
     @classmethod
@@ -98,9 +98,26 @@ class RunEntry:
                           for k, v in data["attrs"].items()},
                    shapes={k: tuple(v) for k, v in data["shapes"].items()},
                    dtypes={k: np.dtype(v) for k, v in data["dtypes"].items()},
-                   sizes=data["sizes"], time=np.asarray(data["time"], dtype=np.float64),
-                   layer=np.asarray(data["layer"], dtype=np.float64),
+                   sizes=data["sizes"], time=_expand(data["time"]), layer=_expand(data["layer"]),
                    problems=list(data["problems"]))
+
+
+def _compact(values: np.ndarray):
+    """Evenly spaced values (records every interval, equal layers) as ``{"start", "step",
+    "n"}`` when that reproduces them bit for bit, else the list: a 10,000-run index stays
+    tens of megabytes, not hundreds."""
+    n = int(values.size)
+    if n >= 3:
+        start, step = float(values[0]), float(values[1] - values[0])
+        if np.array_equal(start + step * np.arange(n), values):
+            return {"start": start, "step": step, "n": n}
+    return values.tolist()
+
+
+def _expand(data) -> np.ndarray:
+    if isinstance(data, dict):
+        return data["start"] + data["step"] * np.arange(int(data["n"]))
+    return np.asarray(data, dtype=np.float64)
 
 
 def _jsonable(value):

@@ -210,12 +210,15 @@ def combined_layout(entries) -> tuple[dict[str, np.ndarray], dict[str, list[np.n
             positions[dim] = [np.arange(first.size)] * len(own)
         else:
             union = np.unique(np.concatenate(own))
-            positions[dim] = [np.searchsorted(union, o) for o in own]
+            shared: dict[bytes, np.ndarray] = {}  # runs with equal coordinates share one
+            positions[dim] = [shared.setdefault(o.tobytes(), np.searchsorted(union, o))
+                              for o in own]
         coords[dim] = union
     for dim in (schema.GRAIN, schema.BASE, schema.EVENT, schema.NV):
         sizes = [int(e.sizes.get(dim, 0)) for e in entries]
+        ranges: dict[int, np.ndarray] = {}  # one array per size, shared by the runs
         coords[dim] = np.arange(max(sizes, default=0))
-        positions[dim] = [np.arange(n) for n in sizes]
+        positions[dim] = [ranges.setdefault(n, np.arange(n)) for n in sizes]
     return coords, positions
 
 
