@@ -4,8 +4,10 @@ Open runs with `open_runs` (re-exported from `datasets.reader`), then call plain
 of the resulting `xarray.Dataset`; results are lazy (dask-backed) datasets with units and
 their own parameters in ``attrs``; plots take ``ax=None`` and return the Axes.
 
-Modules: `profiles` (Figs. 12, 13), `segregation` (Figs. 1-4, 7-10, segregation time),
-`fits` (sqrt law, power law, climb rate: Figs. 4, 11), `ensemble` (means, errors, groups),
+Modules: `windows` (the time windows and decision rules, defined once), `profiles`
+(Figs. 12, 13), `segregation` (Figs. 1-4, 7-10, segregation time, whether the large grains
+rose), `fits` (sqrt law, power law, verdicts, climb rate: Figs. 4, 11), `ensemble` (means,
+errors, groups of runs that may be averaged),
 `plots`, `render` (snapshots and animations: Figs. 5, 6), `synthetic` (runs with planted
 answers), `cli` (``chute-analyze``).
 """
@@ -18,9 +20,10 @@ if not getattr(_datasets, "__chute_contract__", False):  # pragma: no cover - en
         "project's run-dataset package (Hugging Face's 'datasets' has the same name). Install "
         "chute-segregation in its own virtual environment.")
 
-from analysis.ensemble import as_runs, mean_and_sem, over_runs
+from analysis import windows
+from analysis.ensemble import as_runs, group_rows, groups, mean_and_sem, over_runs
 from analysis.errors import AnalysisError
-from analysis.fits import fit_data, linear_fit, power_law, rise_rate, sqrt_law
+from analysis.fits import fit_data, linear_fit, power_law, rise_rate, sqrt_law, verdict
 from analysis.plots import plot_curve, plot_fit, plot_profile, plot_scalar
 from analysis.profiles import layer_profile, per_run_profile, spin_profile, velocity_profile
 from analysis.render import animate, snapshot, snapshots
@@ -30,6 +33,7 @@ from analysis.segregation import (
     height_vs_distance,
     height_vs_time,
     large_height,
+    rise_test,
     segregation_time,
     speed_vs_height,
     time_series,
@@ -37,10 +41,10 @@ from analysis.segregation import (
 from datasets.reader import open_run, open_runs  # noqa: E402
 
 __all__ = [
-    "AnalysisError", "animate", "as_runs", "completion_time", "fit_data", "over_runs",
-    "flow_speed", "height_vs_distance", "height_vs_time", "large_height", "layer_profile",
-    "linear_fit", "mean_and_sem", "open_run", "open_runs", "per_run_profile", "plot_curve",
-    "plot_fit", "plot_profile", "plot_scalar", "power_law", "rise_rate", "segregation_time",
-    "snapshot", "snapshots", "speed_vs_height", "spin_profile", "sqrt_law", "time_series",
-    "velocity_profile",
+    "AnalysisError", "animate", "as_runs", "completion_time", "fit_data", "flow_speed",
+    "group_rows", "groups", "height_vs_distance", "height_vs_time", "large_height",
+    "layer_profile", "linear_fit", "mean_and_sem", "open_run", "open_runs", "over_runs",
+    "per_run_profile", "plot_curve", "plot_fit", "plot_profile", "plot_scalar", "power_law",
+    "rise_rate", "rise_test", "segregation_time", "snapshot", "snapshots", "speed_vs_height",
+    "spin_profile", "sqrt_law", "time_series", "velocity_profile", "verdict", "windows",
 ]

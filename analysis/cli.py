@@ -28,7 +28,7 @@ import numpy as np
 import xarray as xr
 
 from analysis import ensemble as ens
-from analysis import fits, plots, profiles, render, segregation
+from analysis import fits, plots, profiles, render, segregation, windows
 from analysis.errors import AnalysisError
 from datasets.errors import RunFileError
 from datasets.reader import open_runs
@@ -65,8 +65,10 @@ def _parser() -> argparse.ArgumentParser:
         sp.add_argument("--t-min", type=float, default=None, help="start of the time window")
         sp.add_argument("--t-max", type=float, default=None, help="end of the time window")
         sp.add_argument("--by", default=None, metavar="PARAM",
-                        help="group runs by a run parameter (beta_deg, d_large, rotation, "
-                             "...): one curve per value with its ensemble band")
+                        help="group runs by a scene parameter: section.key (contact.mu), a "
+                             "bare key naming one (mu, rotation, d_large), or beta, D, dt, "
+                             "g, steps, threads; runs of different scenes always form "
+                             "separate groups, labelled by what differs")
         sp.add_argument("--skip-bad", action="store_true",
                         help="leave out files that cannot be read instead of stopping")
         return sp
@@ -84,9 +86,17 @@ def _parser() -> argparse.ArgumentParser:
     sp.add_argument("--relative", action="store_true",
                     help="plot the rise above the height at the tilt")
 
+    sp.add_argument("--all-times", action="store_true",
+                    help="continue each curve after its shortest run ends, over the runs "
+                         "that remain (n in the table); default: stop there")
+
     sp = common("flow", "mean flow speed against time, or against large-grain height (Figs. 3, "
                         "8, 9)")
-    sp.add_argument("--vs", choices=("time", "height"), default="time")
+    sp.add_argument("--vs", choices=("time", "height"), default="time",
+                    help="time, or the mean large-grain height (binned, spin-up left out)")
+    sp.add_argument("--all-times", action="store_true",
+                    help="continue each curve after its shortest run ends, over the runs "
+                         "that remain (n in the table); default: stop there")
 
     sp = common("fit", "fit h = alpha sqrt(x) and h = a x^b to the large-grain rise (Fig. 4)")
     sp.add_argument("--stat", choices=("mean", "min"), default="mean")
@@ -163,6 +173,12 @@ def _open(args) -> xr.Dataset:
     for w in caught:
         print(f"{PROG}: warning: {w.message}", file=sys.stderr)
     print(f"{ens.n_runs(ds)} run(s), {ds.sizes.get('time', 0)} records")
+    if args.by is None and args.command not in ("snapshot", "summary"):
+        found = ens.groups(ens.as_runs(ds))
+        if len(found) > 1:
+            print(f"note: the runs belong to {len(found)} scenes, averaged separately: "
+                  + "; ".join(g.label for g in found) + " (--by PARAM groups them by a "
+                  "parameter)")
     return ds
 
 
@@ -193,12 +209,15 @@ def _clean_attrs(attrs: dict) -> dict:
 
 
 def _for_file(res: xr.Dataset) -> xr.Dataset:
-    res = res.copy()
+    # Indexes on coordinates that are not dimensions (the parameter grouped on) do not
+    # survive a file; the coordinates themselves do.
+    res = res.drop_indexes([n for n in res.xindexes if n not in res.dims])
     res.attrs = _clean_attrs(res.attrs)
+    text = {n: res[n].astype(str) for n in res.variables if res[n].dtype == object}
+    res = res.assign_coords({n: v for n, v in text.items() if n in res.coords})
+    res = res.assign({n: v for n, v in text.items() if n not in res.coords})
     for name in res.variables:
         res[name].attrs = _clean_attrs(res[name].attrs)
-        if res[name].dtype == object:
-            res[name] = res[name].astype(str)
     return res
 
 
@@ -264,16 +283,35 @@ def table(rows: list[list], headers: list[str], max_rows: int = MAX_ROWS) -> str
     return "\n".join([line(headers), line(["-" * w for w in widths]), *map(line, cells)])
 
 
-def _group_rows(res: xr.Dataset, dim: str, cols: list[str]) -> str:
-    """Table of `cols` along `dim`, one block per group of a grouped result."""
+def _group_rows(res: xr.Dataset, dim: str, cols: list[str], *, keep=None) -> str:
+    """Table of `cols` along `dim`, one block per group of a grouped result. Rows whose
+    ``avg`` is NaN (no data, or fewer runs than the group has) are left out, and so are
+    rows `keep` rejects."""
     out = []
-    for label, sub in plots._groups(res):
-        rows = [[float(sub[dim][i])] + [sub[c].to_numpy()[i] for c in cols]
-                for i in range(sub.sizes[dim])]
-        if label:
-            out.append(f"[{label}]")
-        out.append(table(rows, [dim] + cols))
-    return "\n".join(out)
+    for label, n, sub in ens.group_rows(res):
+        rows = []
+        for i in range(sub.sizes[dim]):
+            if "avg" in sub and not np.isfinite(sub["avg"].to_numpy()[i]):
+                continue
+            if keep is not None and not keep(sub, i):
+                continue
+            rows.append([float(sub[dim][i])] + [sub[c].to_numpy()[i] for c in cols])
+        out.append(f"[{plots.group_label(label, n)}]")
+        out.append(table(rows, [dim] + cols) if rows else "(no data)")
+        if dim == "time" and rows and "n" in sub and n > 1:
+            out.append(_membership_note(sub, n, rows[-1][0]))
+    return "\n".join(s for s in out if s)
+
+
+def _membership_note(sub: xr.Dataset, n: int, t_last: float) -> str:
+    """Where a group's curve stops, and why (the shortest run ends there)."""
+    counts = sub["n"].to_numpy()
+    t = sub["time"].to_numpy()
+    later = (t > t_last) & (counts > 0)
+    if not later.any():
+        return ""
+    return (f"(ends at t = {t_last:g}, where the shortest of its {n} runs ends; "
+            f"--all-times continues with the runs that remain, n in the table)")
 
 
 def _merge_named(parts: dict[str, xr.Dataset]) -> xr.Dataset:
@@ -303,15 +341,18 @@ def cmd_profiles(ds: xr.Dataset, args) -> int:
     tables = []
     for ax, (q, res) in zip(axes, parts.items()):
         plots.plot_profile(res, ax=ax)
-        tables.append(f"{res.attrs['long_name']} ({res.attrs['error_method']} errors, "
-                      f"t in [{res.attrs['t_first']:g}, {res.attrs['t_last']:g}])")
-        tables.append(_group_rows(res, "layer", ["avg", "sem", "n"]))
+        tables.append(f"{res.attrs['long_name']} [{plots.QUANTITIES[res.attrs['variable']][1]}]"
+                      f", {plots.time_window_text(res)} ({res.attrs['error_method']} errors; "
+                      f"occupied layers only)")
+        tables.append(_group_rows(res, "layer", ["avg", "sem", "n", "count"],
+                                  keep=lambda sub, i: sub["count"].to_numpy()[i] > 0))
     return _finish(fig, _merge_named(parts), args, "\n".join(tables))
 
 
 def cmd_segregation(ds: xr.Dataset, args) -> int:
     stats = ["mean", "min"] if args.stat == "both" else [args.stat]
-    kw = dict(t_min=args.t_min, t_max=args.t_max, by=args.by, relative=args.relative)
+    kw = dict(t_min=args.t_min, t_max=args.t_max, by=args.by, relative=args.relative,
+              common=not args.all_times)
     if args.vs == "time":
         parts = {s: segregation.height_vs_time(ds, s, **kw) for s in stats}
     else:
@@ -321,26 +362,53 @@ def cmd_segregation(ds: xr.Dataset, args) -> int:
     tables = []
     for s, res in parts.items():
         x = None if args.vs == "time" else "distance"
+        var = segregation.HEIGHT_VARS[s]
         plots.plot_curve(res, ax=ax, x=x, label=f"{s} height",
-                         ylabel="large-grain height" + (" rise" if args.relative else ""))
+                         ylabel=plots.quantity_label("mean_height_large", relative=args.relative,
+                                                     name="large-grain height"))
         cols = ["avg", "sem", "n"] + (["distance"] if x else [])
-        tables.append(f"{s} large-grain height against {args.vs}")
+        tables.append(f"{plots.quantity_label(var, relative=args.relative)} against "
+                      f"{args.vs}, {plots.time_window_text(res)}")
         tables.append(_group_rows(res, "time", cols))
     return _finish(fig, _merge_named(parts), args, "\n".join(tables))
 
 
 def cmd_flow(ds: xr.Dataset, args) -> int:
     kw = dict(t_min=args.t_min, t_max=args.t_max, by=args.by)
+    fig, (ax,) = _figure()
     if args.vs == "time":
-        (res,) = _compute(segregation.flow_speed(ds, **kw))
-        x, cols = None, ["avg", "sem", "n"]
+        (res,) = _compute(segregation.flow_speed(ds, common=not args.all_times, **kw))
+        plots.plot_curve(res, ax=ax)
+        text = (f"{plots.quantity_label('mean_vx')} against time, "
+                f"{plots.time_window_text(res)}\n" + _group_rows(res, "time", ["avg", "sem", "n"]))
     else:
         (res,) = _compute(segregation.speed_vs_height(ds, **kw))
-        x, cols = "height", ["height", "avg", "sem", "n"]
-    fig, (ax,) = _figure()
-    plots.plot_curve(res, ax=ax, x=x, ylabel="mean flow speed")
-    text = f"mean flow speed against {args.vs}\n" + _group_rows(res, "time", cols)
+        plots.plot_curve(res, ax=ax, x="height", title=False)
+        ax.set_title(f"binned in height, spin-up left out"
+                     f"{', ' + _window_args(args) if _window_args(args) else ''}",
+                     fontsize="medium")
+        text = (f"{plots.quantity_label('mean_vx')} against the mean large-grain height "
+                f"[d], binned ({res.attrs['form']}; spin-up {res.attrs['spinup']})\n"
+                + _group_rows(res, "height", ["avg", "sem", "n", "records"]))
     return _finish(fig, res, args, text)
+
+
+def _window_args(args) -> str:
+    if args.t_min is None and args.t_max is None:
+        return ""
+    lo = "0" if args.t_min is None else f"{args.t_min:g}"
+    hi = "end" if args.t_max is None else f"{args.t_max:g}"
+    return f"t ∈ [{lo}, {hi}]"
+
+
+def _pm(v, e, digits: int = 4) -> str:
+    if not np.isfinite(v):
+        return "nan"
+    return f"{v:.{digits}g} ± {e:.2g}" if np.isfinite(e) else f"{v:.{digits}g}"
+
+
+def _span(lo, hi) -> str:
+    return f"[{lo:.4g}, {hi:.4g}]" if np.isfinite(lo) and np.isfinite(hi) else "-"
 
 
 def cmd_fit(ds: xr.Dataset, args) -> int:
@@ -354,31 +422,115 @@ def cmd_fit(ds: xr.Dataset, args) -> int:
     pw = fits.power_law(ds, method=args.method, n_boot=min(args.n_boot, 200), seed=args.seed,
                         by=args.by, **kw)
     sq, pw, pts = _compute(sq, pw, fits.fit_data(ds, **kw))
-    fig, axes = _figure(1, 2, figsize=(12.8, 4.6))
+    words = fits.verdict(pw)
+    fig, axes = _figure(1, 2, figsize=(12.8, 4.8))
     plots.plot_fit(sq, pts, ax=axes[0])
-    axes[0].set_title(sq.attrs["model"])
     plots.plot_fit(pw, pts, ax=axes[1])
-    axes[1].set_title(pw.attrs["model"])
-    by = args.by
-    labels = sq[by].to_numpy() if by else ["all"]
-    rows = []
-    for i, label in enumerate(labels):
-        pick = (lambda r, v: r[v].to_numpy()[i]) if by else (lambda r, v: r[v].item())
-        rows.append([label, pick(sq, "n_runs"), pick(sq, "alpha_pooled"),
-                     pick(sq, "alpha_pooled_se"), pick(sq, "alpha_mean"),
-                     pick(sq, "alpha_sem"), pick(pw, "b_pooled"), pick(pw, "b_pooled_se")])
-    text = table(rows, [by or "group", "runs", "alpha", "alpha_se(boot)", "alpha_mean",
-                        "alpha_sem", "b", "b_se"])
-    text += (f"\nh: {sq.attrs['h_definition']}; fit range: {sq.attrs['fit_range']}"
-             f"\nper-run x_end: {_fmt(float(np.nanmin(sq['x_end'])))} .. "
-             f"{_fmt(float(np.nanmax(sq['x_end'])))}; completed "
-             f"{int(sq['completed'].sum())}/{sq.sizes['run']} runs")
+    text = [f"sqrt law h = alpha sqrt(x) and free exponent h = a x^b "
+            f"(h: {sq.attrs['h_definition']} [d]; x: {sq.attrs['x_definition']} [d]; "
+            f"t [{plots.TIME_UNIT}])"]
+    n = sq.sizes["run"]
+    if n > 1:
+        text += ["per group:", _fit_group_table(sq, pw, words)]
+    if n <= MAX_RUN_ROWS:
+        text += ["per run:", _fit_run_table(sq, pw, words)]
+    else:
+        counts = {v: int((words["verdict"] == v).sum()) for v in np.unique(words["verdict"])}
+        text.append("per run: " + "; ".join(f"{v}: {c}" for v, c in counts.items())
+                    + " (every run in the data file)")
+    text.append(f"completed {int(sq['completed'].sum())}/{n} runs (rose significantly and "
+                f"ended on a plateau); rose significantly: {int(sq['rose'].sum())}/{n}")
+    text += _fit_warnings(sq, pw)
+    text += ["rules:",
+             f"- rise: {windows.RULES['rise']}",
+             f"- plateau: {windows.RULES['plateau']}; steady tail: {windows.RULES['steady_tail']}",
+             f"- fit window: {sq.attrs['fit_range']}",
+             f"- spin-up: {windows.RULES['spinup']}",
+             f"- errors: {pw.attrs['error']}",
+             f"- verdict: {windows.RULES['sqrt_verdict']}; inconclusive below "
+             f"{windows.MIN_INDEPENDENT:g} independent points"]
     res = xr.merge([sq, pw.rename({v: f"power_{v}" for v in pw.data_vars
-                                   if v not in ("t_end", "x_end", "completed")})],
+                                   if v not in fits._PER_RUN_FROM_DATA})],
                    combine_attrs="drop", compat="override", join="outer")
+    res = res.assign(verdict=words["verdict"], group_verdict=words["group_verdict"])
     res.attrs = {**sq.attrs, "power_law_method": pw.attrs["method"],
-                 "power_law_n_boot": pw.attrs["n_boot"]}
-    return _finish(fig, res, args, text)
+                 "power_law_n_boot": pw.attrs["n_boot"],
+                 "verdict_rule": windows.RULES["sqrt_verdict"]}
+    return _finish(fig, res, args, "\n".join(text))
+
+
+MAX_RUN_ROWS = 40
+
+
+def _fit_group_table(sq, pw, words) -> str:
+    rows = []
+    gv = np.atleast_1d(words["group_verdict"].to_numpy())
+    for i, (label, n, s) in enumerate(ens.group_rows(sq)):
+        p = pw.isel({ens.GROUP: i}) if ens.GROUP in pw.dims else pw
+        runs_of = plots._runs_of_group(sq, s, label)
+        nr = int(s["n_rose"])
+        pick = (lambda v: sq[v].to_numpy()[runs_of])  # noqa: E731
+        x0, x1 = plots._nan_reduce(np.nanmin, pick("x_start")), plots._nan_reduce(
+            np.nanmax, pick("x_end"))
+        t0, t1 = plots._nan_reduce(np.nanmin, pick("t_start")), plots._nan_reduce(
+            np.nanmax, pick("t_end"))
+        rows.append([label or "all", n, f"{nr}/{n}", f"{int(s['n_completed'])}/{n}",
+                     _pm(float(s["alpha_pooled"]), float(s["alpha_pooled_se"])),
+                     _pm(float(p["b_pooled"]), float(p["b_pooled_se"]), 3),
+                     _fmt(float(p["b_pooled_z"]), 3), _fmt(float(s["r2_pooled"]), 4),
+                     _fmt(float(p["n_independent_total"]), 3), _span(x0, x1), _span(t0, t1),
+                     str(gv[i])])
+    return table(rows, ["group", "runs", "rose", "completed", "alpha ± se", "b ± se",
+                        "(b-1/2)/se", "R2(sqrt)", "n_indep", "x window", "t window",
+                        "verdict"])
+
+
+def _fit_run_table(sq, pw, words) -> str:
+    rows = []
+    for i in range(sq.sizes["run"]):
+        r, p = sq.isel(run=i), pw.isel(run=i)
+        rows.append([str(r["run_id"].item()) if "run_id" in r.coords else str(i),
+                     str(r["group_of_run"].item()) if "group_of_run" in r.coords else "",
+                     _pm(float(r["rise"]), float(r["rise_se"]), 3),
+                     "yes" if bool(r["plateau"]) else "no",
+                     "yes" if bool(r["completed"]) else "no",
+                     _pm(float(r["alpha"]), float(r["alpha_se"])),
+                     _pm(float(p["b"]), float(p["b_se"]), 3), _fmt(float(p["b_z"]), 3),
+                     _fmt(float(r["r2"]), 4), _fmt(float(p["n_independent"]), 3),
+                     _span(float(r["x_start"]), float(r["x_end"])),
+                     _span(float(r["t_start"]), float(r["t_end"])),
+                     str(words["verdict"].to_numpy()[i])])
+    return table(rows, ["run_id", "group", "rise ± se", "plateau", "completed", "alpha ± se",
+                        "b ± se", "(b-1/2)/se", "R2(sqrt)", "n_indep", "x window",
+                        "t window", "verdict"], max_rows=MAX_RUN_ROWS)
+
+
+def _fit_warnings(sq, pw) -> list[str]:
+    out = []
+    ids = [str(v) for v in sq["run_id"].to_numpy()] if "run_id" in sq.coords else [
+        str(i) for i in range(sq.sizes["run"])]
+    for i, rid in enumerate(ids):
+        r, p = sq.isel(run=i), pw.isel(run=i)
+        if not bool(r["rose"]):
+            continue
+        if bool(r["window_in_spinup"]):
+            out.append(f"warning: {rid}: the fit window (t <= {float(r['t_end']):.4g}) lies "
+                       f"within the flow's spin-up (the flow speed saturates at t = "
+                       f"{float(r['t_spinup']):.4g}: {windows.RULES['spinup']})")
+        if bool(p["few_points"]):
+            out.append(f"warning: {rid}: the fit window holds {float(p['n_independent']):.3g} "
+                       f"independent points (fewer than {windows.MIN_INDEPENDENT:g}: "
+                       f"records / autocorrelation time of the residuals); its errors are "
+                       f"unreliable")
+        if not bool(r["completed"]):
+            out.append(f"note: {rid}: not completed (no plateau at its end: still climbing); "
+                       f"the fit window runs to its last record")
+    for label, n, s in ens.group_rows(sq):
+        nr = int(s["n_rose"])
+        if 0 < nr < n:
+            out.append(f"note: {label or 'all'}: pooled over the {nr} of {n} runs that rose "
+                       f"significantly; the other {n - nr} are not fitted")
+    return out
 
 
 def cmd_snapshot(ds: xr.Dataset, args) -> int:
@@ -422,58 +574,86 @@ def cmd_snapshot(ds: xr.Dataset, args) -> int:
 def cmd_summary(ds: xr.Dataset, args) -> int:
     runs = ens.as_runs(ds)
     win = ens.time_window(runs, args.t_min, args.t_max)
-    n_tail = max(1, win.sizes["time"] // 10)
-    tail = win.isel(time=slice(-n_tail, None))
     per_run = xr.Dataset({
         "n_records": win["mean_vx"].count("time"),
-        "t_last": win["time"].where(win["mean_vx"].notnull()).max("time"),
-        "final_speed": tail["mean_vx"].mean("time"),
-        "final_height_large": tail["mean_height_large"].mean("time"),
-        "surface_height": tail["surface_height"].mean("time"),
+        "t_last": windows.last_time(win["mean_vx"]),
+        "final_speed": windows.tail_mean(win["mean_vx"]),
+        "final_height_large": windows.tail_mean(win["mean_height_large"]),
+        "surface_height": windows.tail_mean(win["surface_height"]),
+        "t_spinup": windows.spinup_end(runs),
     })
+    rise = segregation.rise_test(runs)
     seg = segregation.segregation_time(runs, fraction=args.fraction, by=args.by)
     rate = fits.rise_rate(runs, t_min=args.t_min, t_max=args.t_max,
                           stop_fraction=args.fraction, by=args.by)
-    per_run, seg, rate = _compute(per_run, seg, rate)
+    per_run, rise, seg, rate = _compute(per_run, rise, seg, rate)
     cols = ["run_id", "beta_deg", "d_large", "rotation", "seed", "run_status"]
     rows = []
     for i in range(runs.sizes["run"]):
         meta = [runs[c].to_numpy()[i] if c in runs.coords else "" for c in cols]
         rows.append(meta + [int(per_run["n_records"][i]), float(per_run["t_last"][i]),
-                            float(per_run["final_speed"][i]),
+                            float(per_run["t_spinup"][i]), float(per_run["final_speed"][i]),
                             float(per_run["final_height_large"][i]),
-                            float(per_run["surface_height"][i]), float(seg["t_seg"][i]),
-                            float(rate["rate"][i])])
-    headers = cols + ["records", "t_last", "speed_end", "h_large_end", "surface", "t_seg",
-                      "rise_rate"]
-    text = table(rows, headers, max_rows=40)
+                            float(per_run["surface_height"][i]),
+                            "yes" if bool(rise["rose"][i]) else "no",
+                            float(seg["t_seg"][i]), float(rate["rate"][i])])
+    headers = cols + ["records", "t_last", "t_spinup", "speed_end", "h_large_end", "surface",
+                      "rose", "t_seg", "rise_rate"]
+    text = (f"per run; *_end: means over the steady tail ({windows.RULES['steady_tail']}); "
+            f"rose: {windows.RULES['rise']}; t_seg: {seg.attrs['rule']}\n"
+            + table(rows, headers, max_rows=40))
     fig, axes = _figure(1, 2, figsize=(12, 4.4))
     if args.by:
         plots.plot_scalar(seg, ax=axes[0], ylabel=f"segregation time (h = {args.fraction:g} "
-                                                 "surface)")
+                                                 f"surface) [{plots.TIME_UNIT}]")
         plots.plot_scalar(rate, ax=axes[1], mean="rate_mean", sem="rate_sem",
-                          ylabel="climb rate of the large grains")
-        grows = [[v, int(seg["n"][i]), int(seg["n_runs"][i]), float(seg["avg"][i]),
-                  float(seg["sem"][i]), float(rate["rate_mean"][i]), float(rate["rate_sem"][i])]
-                 for i, v in enumerate(seg[args.by].to_numpy())]
-        text += "\n" + table(grows, [args.by, "segregated", "runs", "t_seg", "t_seg_sem",
+                          ylabel=f"climb rate of the large grains [{plots.SPEED_UNIT}]")
+        grows = [[label, int(s["n"]), n, float(s["avg"]), float(s["sem"]),
+                  float(r["rate_mean"]), float(r["rate_sem"])]
+                 for (label, n, s), (_, _, r) in zip(ens.group_rows(seg), ens.group_rows(rate))]
+        text += "\n" + table(grows, ["group", "segregated", "runs", "t_seg", "t_seg_sem",
                                      "rate", "rate_sem"])
     else:
-        idx = np.arange(runs.sizes["run"])
-        axes[0].plot(idx, seg["t_seg"].to_numpy(), "o")
-        axes[0].set_ylabel(f"segregation time (h = {args.fraction:g} surface)")
-        axes[1].errorbar(idx, rate["rate"].to_numpy(), yerr=rate["rate_se"].to_numpy(),
-                         fmt="o", capsize=3)
-        axes[1].set_ylabel("climb rate of the large grains")
-        for ax in axes:
-            ax.set_xlabel("run")
+        _summary_series(runs, per_run, seg, args.fraction, axes)
     seg_r = seg.rename({v: f"t_seg_{v}" for v in ("avg", "sem", "n") if v in seg})
-    res = xr.merge([per_run, seg_r, rate], combine_attrs="drop", compat="override",
+    res = xr.merge([per_run, rise, seg_r, rate], combine_attrs="drop", compat="override",
                    join="outer")
     res.attrs = {"segregation_rule": seg.attrs.get("rule", ""),
                  "rise_rate_fit_range": rate.attrs.get("fit_range", ""),
-                 **({"grouped_by": args.by} if args.by else {})}
+                 "rise_rule": windows.RULES["rise"], "steady_tail": windows.RULES["steady_tail"],
+                 "spinup_rule": windows.RULES["spinup"],
+                 **({"grouped_by": seg.attrs["grouped_by"]} if args.by else {})}
     return _finish(fig, res, args, text)
+
+
+def _summary_series(runs, per_run, seg, fraction, axes, max_runs: int = 20) -> None:
+    """Without groups: each run's large-grain height (with the segregation target) and flow
+    speed (with the end of the spin-up) against time: never an empty panel."""
+    win = ens.time_window(runs)
+    t = win["time"].to_numpy()
+    sub = win[["mean_height_large", "surface_height", "mean_vx"]].isel(
+        run=slice(0, max_runs)).compute()
+    for i in range(sub.sizes["run"]):
+        rid = str(runs["run_id"].to_numpy()[i]) if "run_id" in runs.coords else str(i)
+        (line,) = axes[0].plot(t, sub["mean_height_large"].to_numpy()[i], label=rid)
+        axes[0].plot(t, fraction * sub["surface_height"].to_numpy()[i], linestyle="--",
+                     color=line.get_color(), linewidth=0.8)
+        ts = float(seg["t_seg"][i])
+        if np.isfinite(ts):
+            axes[0].axvline(ts, color=line.get_color(), linestyle=":", linewidth=0.8)
+        axes[1].plot(t, sub["mean_vx"].to_numpy()[i], color=line.get_color(), label=rid)
+        tsp = float(per_run["t_spinup"][i])
+        if np.isfinite(tsp):
+            axes[1].axvline(tsp, color=line.get_color(), linestyle=":", linewidth=0.8)
+    axes[0].set_ylabel(plots.quantity_label("mean_height_large"))
+    axes[0].set_title(f"dashed: {fraction:g} × surface height; dotted: segregation time",
+                      fontsize="small")
+    axes[1].set_ylabel(plots.quantity_label("mean_vx"))
+    axes[1].set_title("dotted: end of the spin-up", fontsize="small")
+    for ax in axes:
+        ax.set_xlabel(plots.LABELS["time"])
+        ax.legend(fontsize="x-small", title=plots._runs_text(runs.sizes["run"]),
+                  title_fontsize="x-small")
 
 
 def _compute(*objs):

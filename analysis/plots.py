@@ -1,9 +1,12 @@
 """Plots of analysis results: curves and profiles with standard-error bands, fits, scalars.
 
 Each function takes a result of `analysis.profiles`, `analysis.segregation` or
-`analysis.fits`, draws on `ax` (a new figure when None) and returns the Axes. A result
-grouped with ``by=...`` (attribute ``grouped_by``) gives one curve per group. Plotting is an
-edge of the package: the values drawn are computed here.
+`analysis.fits`, draws on `ax` (a new figure when None) and returns the Axes. A grouped
+result (a ``group`` dimension) gives one curve per group, labelled by what differs between
+the groups (``β = 20°, rotation off``) and the number of runs behind it. Axes name the
+quantity and its unit as the run files state them: reduced units, lengths in small-grain
+diameters d, time in sqrt(m d²/ε), speeds in d / sqrt(m d²/ε). The title gives the time
+window. Plotting is an edge of the package: the values drawn are computed here.
 """
 
 from __future__ import annotations
@@ -11,54 +14,130 @@ from __future__ import annotations
 import numpy as np
 import xarray as xr
 
+from analysis import ensemble as ens
+
+LENGTH_UNIT = "d"
+TIME_UNIT = "√(m d²/ε)"
+SPEED_UNIT = "d/√(m d²/ε)"
+RATE_UNIT = "1/√(m d²/ε)"
+
+#: Axis labels of the coordinates results are drawn against.
 LABELS = {
-    "time": "time t (reduced units)",
-    "layer": "height above the base (small-grain diameters)",
-    "distance": "mean downstream distance x (small-grain diameters)",
-    "height": "mean large-grain height (small-grain diameters)",
-    "beta_deg": "chute inclination beta (degrees)",
-    "d_large": "large-grain diameter D",
+    "time": f"time t since the tilt [{TIME_UNIT}]",
+    "layer": f"height z above the base [{LENGTH_UNIT}]",
+    "distance": f"mean downstream distance x [{LENGTH_UNIT}]",
+    "height": f"mean large-grain height [{LENGTH_UNIT}]",
 }
+
+#: Quantity and unit of the variables of a run file.
+QUANTITIES = {
+    "mean_vx": ("mean flow speed ⟨v_x⟩", SPEED_UNIT),
+    "vx_layer": ("layer-averaged flow speed v_x", SPEED_UNIT),
+    "omega_layer": ("layer-averaged angular velocity ω", RATE_UNIT),
+    "mean_height_large": ("mean large-grain height", LENGTH_UNIT),
+    "min_height_large": ("minimum large-grain height", LENGTH_UNIT),
+    "mean_height_small": ("mean small-grain height", LENGTH_UNIT),
+    "surface_height": ("surface height", LENGTH_UNIT),
+    "mean_downstream_distance": ("mean downstream distance", LENGTH_UNIT),
+    "area_fraction_layer": ("area fraction", None),
+    "count_layer": ("grains per layer", None),
+    "count_large_layer": ("large grains per layer", None),
+    "kinetic_energy": ("kinetic energy", "ε"),
+    "rotational_energy": ("rotational energy", "ε"),
+}
+
+
+def quantity_label(var: str, *, relative: bool = False, name: str | None = None) -> str:
+    """``"mean flow speed ⟨v_x⟩ [d/√(m d²/ε)]"`` for a variable of the run files."""
+    q, unit = QUANTITIES.get(var, (var, None))
+    q = name or q
+    if relative:
+        q = f"rise of the {q} since the tilt"
+    return f"{q} [{unit}]" if unit else q
 
 
 def _axes(ax):
     if ax is None:
         import matplotlib.pyplot as plt
 
-        _, ax = plt.subplots(figsize=(6, 4), layout="constrained")
+        _, ax = plt.subplots(figsize=(6.4, 4.4), layout="constrained")
     return ax
 
 
-def _groups(res: xr.Dataset):
-    """(label, subset) per group of a grouped result, or one unlabelled entry."""
-    by = res.attrs.get("grouped_by")
-    if by and by in res.dims:
-        return [(f"{by} = {_fmt(v)}", res.sel({by: v})) for v in res[by].to_numpy()]
-    return [(None, res)]
+def _runs_text(n: int) -> str:
+    return f"n = {n} run{'s' if n != 1 else ''}"
+
+
+def group_label(label: str, n: int) -> str:
+    """Legend text of a group: ``"β = 20°, rotation off (n = 4 runs)"``."""
+    return f"{label} ({_runs_text(n)})" if label else _runs_text(n)
 
 
 def _fmt(v) -> str:
     return f"{v:g}" if isinstance(v, (float, np.floating, int, np.integer)) else str(v)
 
 
+def time_window_text(res: xr.Dataset) -> str:
+    """``"t ∈ [0, 200]"``: the records a result covers (from ``t_first``/``t_last``, or from
+    its ``time`` coordinate where ``avg`` is finite)."""
+    if "t_first" in res and "t_last" in res:
+        lo, hi = np.nanmin(res["t_first"].to_numpy()), np.nanmax(res["t_last"].to_numpy())
+    elif "time" in res.dims and "avg" in res:
+        t = res["time"].where(res["avg"].notnull()).to_numpy()
+        if not np.isfinite(t).any():
+            return "no records"
+        lo, hi = np.nanmin(t), np.nanmax(t)
+    else:
+        lo = res.attrs.get("t_min", np.nan)
+        hi = res.attrs.get("t_max", np.nan)
+        if lo is None or hi is None:
+            return ""
+    if not (np.isfinite(lo) and np.isfinite(hi)):
+        return "no records"
+    return f"t ∈ [{lo:.4g}, {hi:.4g}]"
+
+
+def _band_title(res: xr.Dataset) -> str:
+    if res.attrs.get("error_method") == "time blocks":
+        return f"band: ±1 s.e. over {res.attrs.get('n_error_samples', '?')} time blocks"
+    return "band: ±1 s.e. over runs, where n ≥ 2"
+
+
+def _legend(ax, title: str | None = None) -> None:
+    if any(line.get_label() and not line.get_label().startswith("_") for line in ax.lines):
+        ax.legend(fontsize="small", title=title, title_fontsize="small")
+
+
+def _ylabel(res: xr.Dataset, default: str = "") -> str:
+    var = res.attrs.get("variable")
+    if var in QUANTITIES:
+        return quantity_label(var, relative=bool(res.attrs.get("relative", 0)))
+    return res["avg"].attrs.get("long_name", res.attrs.get("long_name", default)) \
+        if "avg" in res else default
+
+
 def plot_curve(res: xr.Dataset, ax=None, *, x: str | None = None, label: str | None = None,
-               band: bool = True, ylabel: str | None = None, **line_kw):
-    """Draw ``avg`` against time (or `x`) with a +-1 standard-error band.
+               band: bool = True, ylabel: str | None = None, title: bool = True,
+               **line_kw):
+    """Draw ``avg`` against time (or `x`) with a +-1 standard-error band where ``n >= 2``.
 
     Parameters
     ----------
     res : xarray.Dataset
-        With ``avg`` and ``sem`` along ``time`` (or ``distance``), e.g. from
-        `analysis.segregation.height_vs_time`.
+        With ``avg``, ``sem`` and ``n`` along ``time`` (or ``distance``, ``height``), e.g.
+        from `analysis.segregation.height_vs_time`.
     ax : matplotlib.axes.Axes, optional
     x : str, optional
-        Variable to put on the horizontal axis (``"distance"`` or ``"height"`` for the
-        parametric curves); by default the result's only dimension besides the group.
+        Variable to put on the horizontal axis (``"distance"`` for the parametric curve of
+        `height_vs_distance`); by default the result's own dimension.
     label : str, optional
-        Legend label (groups get ``by = value`` appended).
+        Legend label (each group adds its label and number of runs).
     band : bool
         Shade avg +- sem.
     ylabel : str, optional
+        Default: the quantity and its unit.
+    title : bool
+        Put the time window in the title.
     **line_kw
         Passed to `Axes.plot`.
 
@@ -68,35 +147,42 @@ def plot_curve(res: xr.Dataset, ax=None, *, x: str | None = None, label: str | N
     """
     ax = _axes(ax)
     res = res.compute()
-    for glabel, sub in _groups(res):
-        xdata = sub[x] if x is not None else sub[sub["avg"].dims[0]]
-        order = np.argsort(xdata.to_numpy(), kind="stable")
-        xv, yv = xdata.to_numpy()[order], sub["avg"].to_numpy()[order]
-        ev = sub["sem"].to_numpy()[order]
-        text = ", ".join(s for s in (label, glabel) if s) or None
+    for glabel, n, sub in ens.group_rows(res):
+        dim = [d for d in sub["avg"].dims][0]
+        xdata = sub[x] if x is not None else sub[dim]
+        xv, yv = xdata.to_numpy(), sub["avg"].to_numpy()
+        ev = sub["sem"].to_numpy()
+        ok = np.isfinite(xv) & np.isfinite(yv)
+        order = np.argsort(np.where(ok, xv, np.inf), kind="stable")[: int(ok.sum())]
+        xv, yv, ev = xv[order], yv[order], ev[order]
+        text = ", ".join(s for s in (label, group_label(glabel, n)) if s)
         (line,) = ax.plot(xv, yv, label=text, **line_kw)
         if band and np.isfinite(ev).any():
-            ax.fill_between(xv, yv - ev, yv + ev, color=line.get_color(), alpha=0.25,
-                            linewidth=0)
+            ax.fill_between(xv, yv - ev, yv + ev, where=np.isfinite(ev),
+                            color=line.get_color(), alpha=0.25, linewidth=0)
     xname = x if x is not None else res["avg"].dims[-1]
     ax.set_xlabel(LABELS.get(xname, xname))
-    ax.set_ylabel(ylabel or res["avg"].attrs.get("long_name", res.attrs.get("long_name", "")))
-    if any(line.get_label() and not line.get_label().startswith("_") for line in ax.lines):
-        ax.legend(fontsize="small")
+    ax.set_ylabel(ylabel or _ylabel(res))
+    if title:
+        ax.set_title(time_window_text(res), fontsize="medium")
+    _legend(ax, _band_title(res) if band else None)
     return ax
 
 
 def plot_profile(res: xr.Dataset, ax=None, *, label: str | None = None, band: bool = True,
-                 xlabel: str | None = None, **line_kw):
+                 xlabel: str | None = None, title: bool = True, **line_kw):
     """Draw a profile: ``avg`` on the horizontal axis against height ``layer`` (Figs. 12, 13).
+
+    Only occupied layers (``count > 0``) are drawn.
 
     Parameters
     ----------
     res : xarray.Dataset
         From `analysis.profiles.layer_profile` (``avg``, ``sem`` along ``layer``).
-    ax, label, band, **line_kw
+    ax, label, band, title, **line_kw
         As in `plot_curve`.
     xlabel : str, optional
+        Default: the quantity and its unit.
 
     Returns
     -------
@@ -104,23 +190,32 @@ def plot_profile(res: xr.Dataset, ax=None, *, label: str | None = None, band: bo
     """
     ax = _axes(ax)
     res = res.compute()
-    for glabel, sub in _groups(res):
+    for glabel, n, sub in ens.group_rows(res):
         z = sub["layer"].to_numpy()
         v, e = sub["avg"].to_numpy(), sub["sem"].to_numpy()
-        text = ", ".join(s for s in (label, glabel) if s) or None
+        occupied = np.isfinite(v) & (sub["count"].to_numpy() > 0 if "count" in sub
+                                     else True)
+        z, v, e = z[occupied], v[occupied], e[occupied]
+        text = ", ".join(s for s in (label, group_label(glabel, n)) if s)
         (line,) = ax.plot(v, z, label=text, **line_kw)
         if band and np.isfinite(e).any():
-            ax.fill_betweenx(z, v - e, v + e, color=line.get_color(), alpha=0.25, linewidth=0)
+            ax.fill_betweenx(z, v - e, v + e, where=np.isfinite(e), color=line.get_color(),
+                             alpha=0.25, linewidth=0)
     ax.set_ylabel(LABELS["layer"])
-    ax.set_xlabel(xlabel or res.attrs.get("long_name", res.attrs.get("variable", "")))
-    if any(line.get_label() and not line.get_label().startswith("_") for line in ax.lines):
-        ax.legend(fontsize="small")
+    ax.set_xlabel(xlabel or _ylabel(res))
+    if title:
+        ax.set_title(f"{res.attrs.get('long_name', '')}, {time_window_text(res)}".strip(", "),
+                     fontsize="medium")
+    _legend(ax, _band_title(res) if band else None)
     return ax
 
 
 def plot_fit(fit: xr.Dataset, points: xr.Dataset | None = None, ax=None, *,
-             max_runs: int = 20):
+             max_runs: int = 20, title: bool = True):
     """Draw the fitted sqrt law (or power law) over the data it was fitted to (Fig. 4).
+
+    Each group's fit window (the x range fitted) is shaded; runs without a significant rise
+    are drawn dotted and not fitted.
 
     Parameters
     ----------
@@ -129,10 +224,12 @@ def plot_fit(fit: xr.Dataset, points: xr.Dataset | None = None, ax=None, *,
         (``a_pooled``, ``b_pooled``).
     points : xarray.Dataset, optional
         From `analysis.fits.fit_data` with the same settings: each run's h(x) is drawn
-        thin, the fitted range in full colour.
+        thin, the fitted points in full colour.
     ax : matplotlib.axes.Axes, optional
     max_runs : int
         Draw at most this many runs' points.
+    title : bool
+        Put the model and the time windows fitted in the title.
 
     Returns
     -------
@@ -140,55 +237,80 @@ def plot_fit(fit: xr.Dataset, points: xr.Dataset | None = None, ax=None, *,
     """
     ax = _axes(ax)
     fit = fit.compute()
-    xmax = 1.0
+    no_rise_drawn = False
     if points is not None:
         points = points.compute()
         for i in range(min(points.sizes.get("run", 1), max_runs)):
             p = points.isel(run=i) if "run" in points.dims else points
             x, h, use = (p[k].to_numpy() for k in ("x", "h", "use"))
-            ax.plot(x, h, color="0.7", linewidth=0.6, zorder=1)
+            rose = bool(p["rose"]) if "rose" in p else True
+            if not rose:
+                ax.plot(x, h, color="0.55", linewidth=0.8, linestyle=":", zorder=1,
+                        label=None if no_rise_drawn else "no significant rise (not fitted)")
+                no_rise_drawn = True
+                continue
+            ax.plot(x, h, color="0.75", linewidth=0.6, zorder=1)
             ax.plot(np.where(use, x, np.nan), np.where(use, h, np.nan), color="0.35",
                     linewidth=0.8, zorder=2)
-            xmax = max(xmax, float(np.nanmax(np.where(np.isfinite(x), x, 0.0))))
-    elif "x_end" in fit:
-        xmax = max(xmax, float(np.nanmax(fit["x_end"].to_numpy())))
-    xs = np.linspace(0.0, xmax, 200)
-    by = fit.attrs.get("grouped_by")
-    groups = ([(f"{by} = {_fmt(v)}", fit.sel({by: v})) for v in fit[by].to_numpy()]
-              if by else [(None, fit)])
-    for (glabel, sub), value in zip(groups, fit[by].to_numpy() if by else [None]):
-        if "x_end" in fit and "run" in fit["x_end"].dims:
-            ends = fit["x_end"]
-            if by and f"{by}_of_run" in fit.coords:
-                ends = ends.where(fit[f"{by}_of_run"] == value)
-            if np.isfinite(ends.to_numpy()).any():
-                xs = np.linspace(0.0, float(np.nanmax(ends.to_numpy())), 200)
+    windows_t = []
+    for glabel, n, sub in ens.group_rows(fit):
+        runs_of = _runs_of_group(fit, sub, glabel)
+        x0 = _nan_reduce(np.nanmin, fit["x_start"].to_numpy()[runs_of])
+        x1 = _nan_reduce(np.nanmax, fit["x_end"].to_numpy()[runs_of])
+        t1 = _nan_reduce(np.nanmax, fit["t_end"].to_numpy()[runs_of])
+        name = group_label(glabel, n)
+        if not np.isfinite(x1):
+            continue
+        windows_t.append(t1)
+        xs = np.linspace(0.0, x1, 200)
         if "alpha_pooled" in sub:
             a, da = float(sub["alpha_pooled"]), float(sub["alpha_pooled_se"])
-            text = f"alpha = {a:.3g} ± {da:.2g}"
+            text = f"α = {a:.3g} ± {da:.2g}"
             ys = a * np.sqrt(xs)
         else:
             a, b, db = (float(sub[k]) for k in ("a_pooled", "b_pooled", "b_pooled_se"))
             text = f"a x^b, b = {b:.3g} ± {db:.2g}"
             ys = a * xs ** b
-        ax.plot(xs, ys, linewidth=2, zorder=3,
-                label=", ".join(s for s in (glabel, text) if s))
+        (line,) = ax.plot(xs, ys, linewidth=2, zorder=3, label=f"{name}: {text}")
+        ax.axvspan(x0 if np.isfinite(x0) else 0.0, x1, color=line.get_color(), alpha=0.08,
+                   zorder=0, linewidth=0)
     ax.set_xlabel(LABELS["distance"])
-    ax.set_ylabel(fit.attrs.get("h_definition", "large-grain height"), fontsize="small")
-    ax.legend(fontsize="small")
+    ax.set_ylabel(f"{fit.attrs.get('h_definition', 'large-grain height')} [{LENGTH_UNIT}]",
+                  fontsize="small")
+    if title:
+        model = fit.attrs.get("model", "")
+        span = (f"fit windows (shaded) end by t = {max(windows_t):.4g}" if windows_t
+                else "no run fitted")
+        ax.set_title(f"{model}; {span}", fontsize="medium")
+    _legend(ax)
     return ax
+
+
+def _nan_reduce(func, values) -> float:
+    values = np.asarray(values, dtype=float)
+    return float(func(values)) if np.isfinite(values).any() else np.nan
+
+
+def _runs_of_group(fit: xr.Dataset, sub: xr.Dataset, label: str) -> np.ndarray:
+    """Positions of the runs of one group in a merged per-run + per-group fit result."""
+    n = fit.sizes.get("run", 1)
+    if not label or "group_of_run" not in fit.coords:
+        return np.arange(n)
+    return np.flatnonzero(fit["group_of_run"].to_numpy() == label)
 
 
 def plot_scalar(res: xr.Dataset, ax=None, *, x: str | None = None, label: str | None = None,
                 ylabel: str | None = None, mean: str = "avg", sem: str = "sem", **kw):
-    """Draw a per-group quantity with error bars against the group coordinate (Fig. 11 rate).
+    """Draw a per-group quantity with error bars against the parameter grouped on (Fig. 11).
 
     Parameters
     ----------
     res : xarray.Dataset
-        With `mean` and `sem` along one dimension (the ``by`` coordinate).
+        With `mean` and `sem` along ``group`` (a grouped result).
     x : str, optional
-        That dimension; by default ``res.attrs["grouped_by"]``.
+        The coordinate along ``group`` to put on the horizontal axis; by default the one
+        grouped on (``res.attrs["grouped_by"]``). Where it does not tell the groups apart
+        (two scenes with the same value), the groups are drawn by label instead.
     mean, sem : str
         Names of the value and error variables (e.g. ``rate_mean``, ``rate_sem``).
 
@@ -199,14 +321,27 @@ def plot_scalar(res: xr.Dataset, ax=None, *, x: str | None = None, label: str | 
     ax = _axes(ax)
     res = res.compute()
     x = x or res.attrs.get("grouped_by") or res[mean].dims[0]
-    xv = res[x].to_numpy()
-    if xv.dtype.kind not in "iuf":
+    xv = np.atleast_1d(res[x].to_numpy())
+    names = [str(v) for v in np.atleast_1d(res[ens.GROUP].to_numpy())] \
+        if ens.GROUP in res.dims else [_fmt(v) for v in xv]
+    if xv.dtype.kind not in "iuf" or len(set(xv.tolist())) < xv.size:
         xv = np.arange(xv.size)
-        ax.set_xticks(xv, [str(v) for v in res[x].to_numpy()])
+        ax.set_xticks(xv, names, rotation=20 if len(names) > 3 else 0, fontsize="small")
+        xlabel = "group"
+    else:
+        xlabel = _param_axis(x)
     ax.errorbar(xv, np.atleast_1d(res[mean].to_numpy()), yerr=np.atleast_1d(
         res[sem].to_numpy()), fmt="o-", capsize=3, label=label, **kw)
-    ax.set_xlabel(LABELS.get(x, x))
+    ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel or res[mean].attrs.get("long_name", mean))
     if label:
         ax.legend(fontsize="small")
     return ax
+
+
+def _param_axis(name: str) -> str:
+    path = ens.SHORT_PATHS.get(name, name)
+    return {"protocol.beta_deg": "chute inclination β [degrees]",
+            "grains.d_large": f"large-grain diameter D [{LENGTH_UNIT}]",
+            "grains.d_small_min": f"smallest small-grain diameter [{LENGTH_UNIT}]",
+            }.get(path, name)

@@ -15,9 +15,11 @@ whose profiles serve as the samples instead.
 
 from __future__ import annotations
 
+import numpy as np
 import xarray as xr
 
 from analysis import ensemble as ens
+from analysis import windows
 from analysis.errors import AnalysisError
 from datasets import schema
 
@@ -91,26 +93,38 @@ def layer_profile(ds: xr.Dataset, var: str = "vx_layer", *, t_min: float | None 
     n_blocks : int
         Number of contiguous time blocks used for the error of a single run (group).
     by : str, optional
-        Run coordinate to group on (e.g. ``beta_deg``): one profile per value.
+        Run parameter to group on (e.g. ``beta_deg``): one profile per group
+        (`analysis.ensemble.groups`: runs of different scenes are never averaged together).
 
     Returns
     -------
     xarray.Dataset, lazy
-        ``avg`` (mean) and ``sem`` with dims ([by,] layer) [units of `var`]; ``n`` (runs,
-        or blocks, per layer); ``count`` (mean grains per layer over the window and runs).
-        Attributes give the variable, the window, the weighting and the error method
-        (``error_method`` is "runs" or "time blocks").
+        ``avg`` (mean) and ``sem`` with dims ([group,] layer) [units of `var`]; ``n`` (runs,
+        or blocks, per layer); ``count`` (mean grains per layer over the window and runs);
+        ``t_first``, ``t_last`` (the window used: every run of a group is averaged over the
+        same records, up to the end of its shortest run). Attributes give the variable,
+        the window asked for, the weighting and the error method (``error_method`` is
+        "runs" or "time blocks").
     """
     runs = ens.as_runs(ds)
-    return ens.apply_by(runs, by, lambda sub: _ensemble_profile(sub, var, t_min, t_max,
-                                                                n_blocks))
+    return ens.apply_groups(runs, by, lambda sub: _ensemble_profile(sub, var, t_min, t_max,
+                                                                    n_blocks))
 
 
 def _ensemble_profile(runs: xr.Dataset, var: str, t_min, t_max, n_blocks: int) -> xr.Dataset:
     ens.require(runs, var, "count_layer", why=f"needed for the {var} profile")
     win = ens.time_window(runs, t_min, t_max)
-    w = _weights(win, var)
+    # One window for every run of the group: up to the last record of its shortest run.
+    marker = win["profile_steps"] if "profile_steps" in win else win[var].isel({LAYER: 0})
     nr = ens.n_runs(win)
+    if nr == 1:
+        # A single run: its own records (one small series is read to find them).
+        win = win.isel({TIME: np.flatnonzero(marker.isel({RUN: 0}).notnull().to_numpy())})
+        marker = win["profile_steps"] if "profile_steps" in win else win[var].isel(
+            {LAYER: 0})
+    t_common = windows.last_time(marker).min(RUN)
+    inside = win[TIME] <= t_common
+    w = _weights(win, var).where(inside, 0.0)
     if nr > 1:
         num, den = _weighted_sums(win[var], w, TIME)
         samples = num / den.where(den > 0)
@@ -122,26 +136,30 @@ def _ensemble_profile(runs: xr.Dataset, var: str, t_min, t_max, n_blocks: int) -
             raise AnalysisError("a single run needs at least 2 records in the window for "
                                 "block errors")
         blocks = xr.DataArray(ens.block_labels(nt, n_blocks), dims=TIME, name="block")
-        q = win[var].isel({RUN: 0})
-        wb = w.isel({RUN: 0})
+        q = win[var].isel({RUN: 0}, drop=True)
+        wb = w.isel({RUN: 0}, drop=True)
         num = (q * wb).where(wb > 0).groupby(blocks).sum(skipna=True)
         den = wb.where(wb > 0).groupby(blocks).sum(skipna=True)
         samples = num / den.where(den > 0)
         out = ens.mean_and_sem(samples, "block")
         method, n_samples = "time blocks", int(blocks.max()) + 1
-    count = win["count_layer"].mean([RUN, TIME])
+    count = win["count_layer"].where(inside).mean([RUN, TIME])
     out["count"] = count.assign_attrs(long_name="mean number of grains in the layer",
                                       units="1")
     if "layer_bounds" in runs.coords or "layer_bounds" in runs:
-        out = out.assign_coords(layer_bounds=runs["layer_bounds"].isel(
-            {RUN: 0}, missing_dims="ignore"))
+        bounds = runs["layer_bounds"].isel({RUN: 0}, missing_dims="ignore")
+        out = out.assign_coords(layer_bounds=bounds.reset_coords(drop=True))
     src = runs[var]
     out["avg"].attrs = ens.units_attrs(src)
     out["sem"].attrs = {"long_name": f"standard error of the mean ({method})", "units": "1"}
+    t_used = win[TIME].where(inside & (marker.notnull().any(RUN)))
+    out["t_first"] = t_used.min(TIME).assign_attrs(long_name="first record averaged",
+                                                   units="1")
+    out["t_last"] = t_used.max(TIME).assign_attrs(long_name="last record averaged", units="1")
     out.attrs = ens.units_attrs(
-        src, variable=var, t_min=_f(t_min), t_max=_f(t_max),
-        t_first=float(win[TIME][0]), t_last=float(win[TIME][-1]),
-        n_records=int(win.sizes[TIME]), n_runs=nr, error_method=method,
+        src, variable=var, t_min=_f(t_min), t_max=_f(t_max), error_method=method,
+        window="the records in [t_min, t_max] up to the last record of the group's shortest "
+               "run (t_first .. t_last)",
         n_error_samples=n_samples,
         weighting=("profile_steps (steps per record: a per-step quantity)" if var in PER_STEP_VARS
                    else "count_layer * profile_steps (grain-steps per layer and record)"),

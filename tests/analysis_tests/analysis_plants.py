@@ -1,5 +1,5 @@
-"""Planted answers shared by the analysis fixtures and tests (unique module name: conftest
-modules of other test folders cannot shadow it)."""
+"""Planted answers and helpers shared by the analysis fixtures and tests (unique module name:
+conftest modules of other test folders cannot shadow it)."""
 
 from __future__ import annotations
 
@@ -16,3 +16,12 @@ SMALL = {"n_small": 40, "n_large": 4, "n_layer": 36, "n_time": 101, "t_end": 400
 
 def beta_run(beta: float, seed: int, **kw) -> syn.SyntheticRun:
     return syn.SyntheticRun(beta_deg=beta, seed=seed, **{**SMALL, **BETA_PLANTS[beta], **kw})
+
+
+def run_cli(capsys, *argv) -> tuple[int, str, str]:
+    """Run ``chute-analyze`` in-process: (exit status, stdout, stderr)."""
+    from analysis.cli import main
+
+    rc = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return rc, out, err

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dask.array as da
 import numpy as np
 import pytest
+import xarray as xr
 from analysis_plants import BETA_PLANTS, N_SEEDS
 
 from analysis import AnalysisError, profiles, synthetic
@@ -35,6 +36,7 @@ def test_linear_velocity_profile_recovered_over_runs(opened, beta_runs):
 def test_profiles_grouped_by_beta(opened, beta_runs):
     res = profiles.velocity_profile(opened.runs(beta_runs), by="beta_deg").compute()
     assert list(res["beta_deg"].to_numpy()) == sorted(BETA_PLANTS)
+    assert (res["n_runs"] == N_SEEDS).all() and (res["t_last"] == 400.0).all()
     for beta, plant in BETA_PLANTS.items():
         sub = res.sel(beta_deg=beta)
         assert _slope(sub) == pytest.approx(plant["shear_rate"], abs=1e-3)
@@ -83,3 +85,27 @@ def test_spin_profile_needs_rotation(opened, norot_run):
 def test_empty_window_is_an_error(opened, exact_run):
     with pytest.raises(AnalysisError, match="no records in the time window"):
         profiles.velocity_profile(opened.run(exact_run[0]), t_min=1e6)
+
+
+def test_per_step_layer_quantities_count_their_empty_records_as_zero():
+    # layer 1 is empty in the first interval: its mean area fraction over both is 0.1
+    ds = xr.Dataset({
+        "area_fraction_layer": (("time", "layer"), [[0.5, 0.0], [0.5, 0.2]]),
+        "count_layer": (("time", "layer"), [[10.0, 0.0], [10.0, 2.0]]),
+        "vx_layer": (("time", "layer"), [[1.0, np.nan], [3.0, 4.0]]),
+        "profile_steps": ("time", [100, 100]),
+    }, coords={"time": [1.0, 2.0], "layer": [0.5, 1.5]})
+    area = profiles.per_run_profile(ds, "area_fraction_layer").squeeze().values
+    np.testing.assert_allclose(area, [0.5, 0.1])
+    # a per-grain mean is still weighted by grain-steps: layer 1 holds grains only at t = 2
+    vx = profiles.per_run_profile(ds, "vx_layer").squeeze().values
+    np.testing.assert_allclose(vx, [2.0, 4.0])
+
+
+@pytest.mark.parametrize("var", profiles.PER_STEP_VARS)
+def test_every_per_step_variable_is_weighted_by_steps(var):
+    data = {"count_layer": (("time", "layer"), [[5.0], [0.0]]),
+            "profile_steps": ("time", [10, 30])}
+    data[var] = (("time", "layer"), [[2.0], [0.0]])  # replaces count_layer when var is it
+    ds = xr.Dataset(data, coords={"time": [1.0, 2.0]})
+    np.testing.assert_allclose(profiles.per_run_profile(ds, var).squeeze(), 0.5)

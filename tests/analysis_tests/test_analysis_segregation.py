@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from analysis_plants import BETA_PLANTS, N_SEEDS
 
-from analysis import AnalysisError, segregation
+from analysis import AnalysisError, segregation, windows
 
 
 def _first_record_at_or_after(times, t):
@@ -33,6 +33,7 @@ def test_completion_time_against_plateau(opened, exact_run):
 def test_runs_that_never_segregate_give_nan(opened, beta_runs):
     res = segregation.segregation_time(opened.runs(beta_runs), by="beta_deg").compute()
     slow, fast = res.sel(beta_deg=20.0), res.sel(beta_deg=26.0)
+    assert res.sizes["group"] == 2 and res["group"].values[0].startswith("β = 20°")
     assert int(slow["n"]) == 0 and int(slow["n_runs"]) == N_SEEDS
     assert np.isnan(float(slow["avg"]))
     assert int(fast["n"]) == N_SEEDS and np.isfinite(float(fast["avg"]))
@@ -71,17 +72,32 @@ def test_two_runs_differing_only_in_beta_are_grouped(opened, beta_runs):
     ds = opened.runs(pair)
     res = segregation.flow_speed(ds, by="beta_deg").compute()
     assert list(res["beta_deg"].to_numpy()) == [20.0, 26.0]
-    assert (res["n"] == 1).all()
+    assert (res["n"] == 1).all() and (res["n_runs"] == 1).all()
     final = res["avg"].isel(time=-1).to_numpy()
     np.testing.assert_allclose(final, [BETA_PLANTS[20.0]["speed"], BETA_PLANTS[26.0]["speed"]],
                                atol=0.1)
 
 
-def test_speed_vs_height(opened, beta_runs):
-    res = segregation.speed_vs_height(opened.runs(beta_runs[:N_SEEDS])).compute()
-    assert set(res.data_vars) >= {"avg", "sem", "height", "height_sem"}
-    assert float(res["height"][0]) == pytest.approx(8.0, abs=0.05)
-    assert (res["n"] == N_SEEDS).all()
+def test_speed_vs_height_is_binned_in_height(opened, beta_runs):
+    ds = opened.runs(beta_runs[:N_SEEDS])
+    res = segregation.speed_vs_height(ds).compute()
+    assert set(res.data_vars) >= {"avg", "sem", "n", "records"}
+    assert res["height"].to_index().is_monotonic_increasing
+    edges = res["height_bounds"].to_numpy()
+    np.testing.assert_allclose(edges[:, 1] - edges[:, 0], 1.0)  # the layers of the files
+    filled = res["records"] > 0
+    assert int(filled.sum()) >= 5
+    # Spin-up left out: past 90 % of the planted final speed at every height, and the final
+    # speed itself once the flow has settled (above the lowest bins).
+    v = res["avg"].where(filled, drop=True).to_numpy()
+    assert (v >= 0.9 * 2.0 - 0.05).all()
+    np.testing.assert_allclose(v[2:], 2.0, atol=0.05)
+    assert int(res["n"].max()) == N_SEEDS
+    # Every record after the spin-up is in one bin.
+    t_spin = float(windows.spinup_end(ds).max())
+    assert int(res["records"].sum()) >= N_SEEDS * int((ds["time"] >= t_spin).sum()) - 4
+    with_spinup = segregation.speed_vs_height(ds, skip_spinup=False).compute()
+    assert float(with_spinup["avg"].isel(height=8)) < 1.95  # the initial heights, slow flow
 
 
 def test_bad_arguments(opened, exact_run):
