@@ -73,7 +73,8 @@ def _parser() -> argparse.ArgumentParser:
                         help="leave out files that cannot be read instead of stopping")
         return sp
 
-    sp = common("profiles", "layer-averaged flow speed and spin against height (Figs. 12, 13)")
+    sp = common("profiles", "layer-averaged flow speed and spin against height (Figs. 12, 13); "
+                            "without --t-min, after the spin-up")
     sp.add_argument("--quantity", choices=("vx", "omega", "both"), default="both",
                     help="which profile (default both; omega only for rotating runs)")
     sp.add_argument("--blocks", type=int, default=10,
@@ -296,7 +297,8 @@ def _group_rows(res: xr.Dataset, dim: str, cols: list[str], *, keep=None) -> str
             if keep is not None and not keep(sub, i):
                 continue
             rows.append([float(sub[dim][i])] + [sub[c].to_numpy()[i] for c in cols])
-        out.append(f"[{plots.group_label(label, n)}]")
+        window = f", {plots.time_window_text(sub)}" if "t_first" in sub else ""
+        out.append(f"[{plots.group_label(label, n)}{window}]")
         out.append(table(rows, [dim] + cols) if rows else "(no data)")
         if dim == "time" and rows and "n" in sub and n > 1:
             out.append(_membership_note(sub, n, rows[-1][0]))
@@ -330,7 +332,9 @@ def _merge_named(parts: dict[str, xr.Dataset]) -> xr.Dataset:
 
 
 def cmd_profiles(ds: xr.Dataset, args) -> int:
-    kw = dict(t_min=args.t_min, t_max=args.t_max, n_blocks=args.blocks, by=args.by)
+    # Without --t-min the window starts after the spin-up (the flow speed has saturated).
+    kw = dict(t_min=args.t_min, t_max=args.t_max, n_blocks=args.blocks, by=args.by,
+              skip_spinup=args.t_min is None)
     want = ["vx", "omega"] if args.quantity == "both" else [args.quantity]
     if args.quantity == "both" and "omega_layer" not in ds:
         want = ["vx"]
@@ -341,9 +345,9 @@ def cmd_profiles(ds: xr.Dataset, args) -> int:
     tables = []
     for ax, (q, res) in zip(axes, parts.items()):
         plots.plot_profile(res, ax=ax)
+        spin = "; spin-up left out" if res.attrs.get("skip_spinup") else ""
         tables.append(f"{res.attrs['long_name']} [{plots.QUANTITIES[res.attrs['variable']][1]}]"
-                      f", {plots.time_window_text(res)} ({res.attrs['error_method']} errors; "
-                      f"occupied layers only)")
+                      f" ({res.attrs['error_method']} errors; occupied layers only{spin})")
         tables.append(_group_rows(res, "layer", ["avg", "sem", "n", "count"],
                                   keep=lambda sub, i: sub["count"].to_numpy()[i] > 0))
     return _finish(fig, _merge_named(parts), args, "\n".join(tables))

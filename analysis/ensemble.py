@@ -65,6 +65,18 @@ def as_runs(ds: xr.Dataset) -> xr.Dataset:
     return out.assign_coords({c: (RUN, [v]) for c, v in found.items() if c not in ds.coords})
 
 
+def series(da: xr.DataArray) -> xr.DataArray:
+    """A per-record series of many runs as one dask chunk along ``run``.
+
+    The reader gives each run its own chunk; for the small ``(run, time)`` scalars
+    (``mean_vx``, heights, distances: 8 bytes a record) that would make every later
+    operation one tiny task per run, and scheduling them costs more than the arithmetic.
+    """
+    if RUN in da.dims and da.chunks is not None:
+        return da.chunk({RUN: -1})
+    return da
+
+
 def n_runs(ds: xr.Dataset) -> int:
     """Number of runs in `ds` (1 when it has no ``run`` dimension)."""
     return int(ds.sizes.get(RUN, 1))

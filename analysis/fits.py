@@ -145,7 +145,7 @@ def fit_data(ds: xr.Dataset, *, stat: str = "mean", relative: bool = True,
     ens.require(runs, "mean_downstream_distance", seg.HEIGHT_VARS.get(stat, stat), "mean_vx")
     win = ens.time_window(runs)
     h = seg.large_height(runs, stat, relative=relative)
-    x = win["mean_downstream_distance"]
+    x = ens.series(win["mean_downstream_distance"])
     t = win[TIME]
     test = seg.rise_test(runs, stat)
     t_done = seg.completion_time(runs, fraction=fraction, reference=reference, stat=stat)

@@ -190,13 +190,17 @@ def plot_profile(res: xr.Dataset, ax=None, *, label: str | None = None, band: bo
     """
     ax = _axes(ax)
     res = res.compute()
-    for glabel, n, sub in ens.group_rows(res):
+    rows = ens.group_rows(res)
+    windows_differ = len({time_window_text(sub) for _, _, sub in rows}) > 1
+    for glabel, n, sub in rows:
         z = sub["layer"].to_numpy()
         v, e = sub["avg"].to_numpy(), sub["sem"].to_numpy()
         occupied = np.isfinite(v) & (sub["count"].to_numpy() > 0 if "count" in sub
                                      else True)
         z, v, e = z[occupied], v[occupied], e[occupied]
         text = ", ".join(s for s in (label, group_label(glabel, n)) if s)
+        if windows_differ:
+            text += f", {time_window_text(sub)}"
         (line,) = ax.plot(v, z, label=text, **line_kw)
         if band and np.isfinite(e).any():
             ax.fill_betweenx(z, v - e, v + e, where=np.isfinite(e), color=line.get_color(),
@@ -204,7 +208,8 @@ def plot_profile(res: xr.Dataset, ax=None, *, label: str | None = None, band: bo
     ax.set_ylabel(LABELS["layer"])
     ax.set_xlabel(xlabel or _ylabel(res))
     if title:
-        ax.set_title(f"{res.attrs.get('long_name', '')}, {time_window_text(res)}".strip(", "),
+        window = "" if windows_differ else time_window_text(rows[0][2])
+        ax.set_title(f"{res.attrs.get('long_name', '')}, {window}".strip(", "),
                      fontsize="medium")
     _legend(ax, _band_title(res) if band else None)
     return ax

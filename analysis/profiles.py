@@ -78,8 +78,8 @@ def per_run_profile(ds: xr.Dataset, var: str = "vx_layer", *, t_min: float | Non
 
 
 def layer_profile(ds: xr.Dataset, var: str = "vx_layer", *, t_min: float | None = None,
-                  t_max: float | None = None, n_blocks: int = 10, by: str | None = None
-                  ) -> xr.Dataset:
+                  t_max: float | None = None, n_blocks: int = 10, by: str | None = None,
+                  skip_spinup: bool = False) -> xr.Dataset:
     """Ensemble profile of a layer variable against height, with standard errors.
 
     Parameters
@@ -95,6 +95,9 @@ def layer_profile(ds: xr.Dataset, var: str = "vx_layer", *, t_min: float | None 
     by : str, optional
         Run parameter to group on (e.g. ``beta_deg``): one profile per group
         (`analysis.ensemble.groups`: runs of different scenes are never averaged together).
+    skip_spinup : bool
+        Also leave out the spin-up (`analysis.windows.spinup_end`): the window of a group
+        starts where the last of its runs has finished spinning up.
 
     Returns
     -------
@@ -107,23 +110,33 @@ def layer_profile(ds: xr.Dataset, var: str = "vx_layer", *, t_min: float | None 
         "runs" or "time blocks").
     """
     runs = ens.as_runs(ds)
-    return ens.apply_groups(runs, by, lambda sub: _ensemble_profile(sub, var, t_min, t_max,
-                                                                    n_blocks))
+    return ens.apply_groups(runs, by, lambda sub: _ensemble_profile(
+        sub, var, t_min, t_max, n_blocks, skip_spinup))
 
 
-def _ensemble_profile(runs: xr.Dataset, var: str, t_min, t_max, n_blocks: int) -> xr.Dataset:
+def _ensemble_profile(runs: xr.Dataset, var: str, t_min, t_max, n_blocks: int,
+                      skip_spinup: bool) -> xr.Dataset:
     ens.require(runs, var, "count_layer", why=f"needed for the {var} profile")
     win = ens.time_window(runs, t_min, t_max)
-    # One window for every run of the group: up to the last record of its shortest run.
+    # One window for every run of the group: up to the last record of its shortest run
+    # (and, skipping the spin-up, from the end of its slowest spin-up).
     marker = win["profile_steps"] if "profile_steps" in win else win[var].isel({LAYER: 0})
+    t_start = windows.spinup_end(runs).max(RUN) if skip_spinup else None
     nr = ens.n_runs(win)
     if nr == 1:
         # A single run: its own records (one small series is read to find them).
-        win = win.isel({TIME: np.flatnonzero(marker.isel({RUN: 0}).notnull().to_numpy())})
+        keep = marker.isel({RUN: 0}).notnull()
+        if t_start is not None:
+            keep = keep & (win[TIME] >= t_start)
+        win = win.isel({TIME: np.flatnonzero(keep.to_numpy())})
+        if win.sizes[TIME] == 0:
+            raise AnalysisError("no records after the spin-up in the time window")
         marker = win["profile_steps"] if "profile_steps" in win else win[var].isel(
             {LAYER: 0})
     t_common = windows.last_time(marker).min(RUN)
     inside = win[TIME] <= t_common
+    if t_start is not None:
+        inside = inside & (win[TIME] >= t_start)
     w = _weights(win, var).where(inside, 0.0)
     if nr > 1:
         num, den = _weighted_sums(win[var], w, TIME)
@@ -159,7 +172,10 @@ def _ensemble_profile(runs: xr.Dataset, var: str, t_min, t_max, n_blocks: int) -
     out.attrs = ens.units_attrs(
         src, variable=var, t_min=_f(t_min), t_max=_f(t_max), error_method=method,
         window="the records in [t_min, t_max] up to the last record of the group's shortest "
-               "run (t_first .. t_last)",
+               "run (t_first .. t_last)" + (", after the spin-up of every run ("
+                                            + windows.RULES["spinup"] + ")"
+                                            if skip_spinup else ""),
+        skip_spinup=int(skip_spinup),
         n_error_samples=n_samples,
         weighting=("profile_steps (steps per record: a per-step quantity)" if var in PER_STEP_VARS
                    else "count_layer * profile_steps (grain-steps per layer and record)"),

@@ -54,8 +54,8 @@ def large_height(ds: xr.Dataset, stat: str = "mean", *, relative: bool = False,
     var = _height_var(stat)
     runs = ens.as_runs(ds)
     ens.require(runs, var)
-    h0 = ens.time_window(runs)[var].isel({TIME: 0}, drop=True)
-    h = ens.time_window(runs, t_min, t_max)[var]
+    h0 = ens.series(ens.time_window(runs)[var]).isel({TIME: 0}, drop=True)
+    h = ens.series(ens.time_window(runs, t_min, t_max)[var])
     if relative:
         h = (h - h0).assign_attrs(long_name=f"rise of the {stat} large-grain height since "
                                             "the tilt")
@@ -97,9 +97,9 @@ def time_series(ds: xr.Dataset, var: str, *, t_min: float | None = None,
     ens.require(runs, var)
 
     def one(sub: xr.Dataset) -> xr.Dataset:
-        q = ens.time_window(sub, t_min, t_max)[var]
+        q = ens.series(ens.time_window(sub, t_min, t_max)[var])
         if relative:
-            q = q - ens.time_window(sub)[var].isel({TIME: 0}, drop=True)
+            q = q - ens.series(ens.time_window(sub)[var]).isel({TIME: 0}, drop=True)
         out = ens.mean_over_runs(q.assign_attrs(sub[var].attrs), common=common)
         out["avg"].attrs = dict(sub[var].attrs)
         out.attrs = ens.units_attrs(sub[var], variable=var, t_min=_f(t_min), t_max=_f(t_max),
@@ -165,7 +165,7 @@ def height_vs_distance(ds: xr.Dataset, stat: str = "mean", *, x: np.ndarray | No
 
     def one(sub: xr.Dataset) -> xr.Dataset:
         h = large_height(sub, stat, relative=relative, t_min=t_min, t_max=t_max)
-        xd = ens.time_window(sub, t_min, t_max)["mean_downstream_distance"]
+        xd = ens.series(ens.time_window(sub, t_min, t_max)["mean_downstream_distance"])
         if x is None:
             out = ens.mean_over_runs(h, common=common)
             xs = ens.mean_over_runs(xd, common=common)
@@ -229,7 +229,7 @@ def speed_vs_height(ds: xr.Dataset, *, bins=None, t_min: float | None = None,
 
     def one(sub: xr.Dataset) -> xr.Dataset:
         win = ens.time_window(sub, t_min, t_max)
-        v, h = win["mean_vx"], win["mean_height_large"]
+        v, h = ens.series(win["mean_vx"]), ens.series(win["mean_height_large"])
         if skip_spinup:
             t_spin = windows.spinup_end(sub)
             keep = win[TIME] >= t_spin
@@ -326,7 +326,7 @@ def rise_test(ds: xr.Dataset, stat: str = "mean") -> xr.Dataset:
     ens.require(runs, var)
     win = windows.after_tilt(runs)
     res = xr.apply_ufunc(
-        _rise_1d, win[var], input_core_dims=[[TIME]], output_core_dims=[["rise_stat"]],
+        _rise_1d, ens.series(win[var]), input_core_dims=[[TIME]], output_core_dims=[["rise_stat"]],
         vectorize=True, dask="parallelized", output_dtypes=[float],
         kwargs={"t": win[TIME].to_numpy()},
         dask_gufunc_kwargs={"output_sizes": {"rise_stat": len(RISE_FIELDS)},
@@ -419,11 +419,11 @@ def completion_time(ds: xr.Dataset, *, fraction: float = 0.9, reference: str = "
     win = ens.time_window(runs)
     if reference == "surface":
         ens.require(win, var, "surface_height")
-        reached = win[var] >= fraction * win["surface_height"]
+        reached = ens.series(win[var]) >= fraction * ens.series(win["surface_height"])
         rule = f"{var} >= {fraction:g} * surface_height"
     else:
         ens.require(win, var)
-        h = win[var]
+        h = ens.series(win[var])
         test = rise_test(runs, stat)
         h0 = h.isel({TIME: 0}, drop=True)
         final = windows.tail_mean(h)

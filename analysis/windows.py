@@ -150,6 +150,8 @@ def spinup_end(ds: xr.Dataset) -> xr.DataArray:
         Time [reduced time since the tilt].
     """
     v = after_tilt(ds)[SPINUP_VARIABLE]
+    if RUN in v.dims and v.chunks is not None:  # one chunk along run (ensemble.series)
+        v = v.chunk({RUN: -1})
     reached = v >= SPINUP_FRACTION * tail_mean(v)
     t = v[TIME].where(reached).min(TIME)
     return t.assign_attrs(long_name="end of the spin-up (flow speed saturated)", units="1",

@@ -33,8 +33,8 @@ def test_profiles_netcdf(capsys, tmp_path, glob_all):
         ok = np.isfinite(v)
         assert np.polyfit(z[ok], v[ok], 1)[0] == pytest.approx(plant["shear_rate"], abs=1e-3)
         np.testing.assert_allclose(sub["omega_avg"].to_numpy()[ok], -0.05, atol=0.01)
-    assert "layer-averaged flow speed [d/√(m d²/ε)], t ∈ [52, 400]" in out
-    assert "[β = 20°, " in out and f"(n = {N_SEEDS} runs)]" in out
+    assert "layer-averaged flow speed [d/√(m d²/ε)]" in out
+    assert "[β = 20°, " in out and f"(n = {N_SEEDS} runs), t ∈ [52, 400]]" in out
     # occupied layers only: the table stops below the surface (30)
     assert " 29.5 " in out and " 30.5 " not in out
 
@@ -48,6 +48,10 @@ def test_profiles_csv_and_pdf(capsys, tmp_path, beta_runs):
     assert {"layer", "vx_avg", "vx_sem"} <= set(df.columns)
     row = df[df["layer"] == 10.5].iloc[0]
     assert row["vx_avg"] == pytest.approx(BETA_PLANTS[20.0]["shear_rate"] * 10.5, abs=0.01)
+    # Without --t-min the spin-up is left out: the flow speed (tau = 10) reaches 90 % of its
+    # final value at t = 23, the first record after it is at t = 24.
+    scalars = pd.read_csv(tmp_path / "p_scalars.csv")
+    assert float(scalars["vx_t_first"].iloc[0]) == 24.0
 
 
 def test_segregation_vs_time_and_distance(capsys, tmp_path, glob_all):
