@@ -471,12 +471,12 @@ def _fit_group_table(sq, pw, words) -> str:
     gv = np.atleast_1d(words["group_verdict"].to_numpy())
     for i, (label, n, s) in enumerate(ens.group_rows(sq)):
         p = pw.isel({ens.GROUP: i}) if ens.GROUP in pw.dims else pw
-        runs_of = plots._runs_of_group(sq, s, label)
+        runs_of = ens.runs_of_group(sq, label)
         nr = int(s["n_rose"])
         pick = (lambda v: sq[v].to_numpy()[runs_of])  # noqa: E731
-        x0, x1 = plots._nan_reduce(np.nanmin, pick("x_start")), plots._nan_reduce(
+        x0, x1 = plots.nan_reduce(np.nanmin, pick("x_start")), plots.nan_reduce(
             np.nanmax, pick("x_end"))
-        t0, t1 = plots._nan_reduce(np.nanmin, pick("t_start")), plots._nan_reduce(
+        t0, t1 = plots.nan_reduce(np.nanmin, pick("t_start")), plots.nan_reduce(
             np.nanmax, pick("t_end"))
         rows.append([label or "all", n, f"{nr}/{n}", f"{int(s['n_completed'])}/{n}",
                      _pm(float(s["alpha_pooled"]), float(s["alpha_pooled_se"])),
@@ -656,7 +656,7 @@ def _summary_series(runs, per_run, seg, fraction, axes, max_runs: int = 20) -> N
     axes[1].set_title("dotted: end of the spin-up", fontsize="small")
     for ax in axes:
         ax.set_xlabel(plots.LABELS["time"])
-        ax.legend(fontsize="x-small", title=plots._runs_text(runs.sizes["run"]),
+        ax.legend(fontsize="x-small", title=plots.runs_text(runs.sizes["run"]),
                   title_fontsize="x-small")
 
 

@@ -265,8 +265,8 @@ def resolve_param(ds: xr.Dataset | xr.DataArray, name: str) -> str:
         return path
     matches = sorted({c for c in coords if "." in c and c.rsplit(".", 1)[1] == name})
     if len(matches) == 1:
-        return _SHORT_OF_PATH.get(matches[0]) if _SHORT_OF_PATH.get(
-            matches[0]) in coords else matches[0]
+        short = _SHORT_OF_PATH.get(matches[0])
+        return short if short in coords else matches[0]
     if len(matches) > 1:
         raise AnalysisError(f"cannot group by {name!r}: it names {len(matches)} scene "
                             f"parameters ({', '.join(matches)}); give one as section.key")
@@ -493,6 +493,15 @@ def group_rows(res: xr.Dataset):
                 for i, lab in enumerate(res[GROUP].to_numpy())]
     n = int(res["n_runs"]) if "n_runs" in res.coords or "n_runs" in res else 1
     return [("", n, res)]
+
+
+def runs_of_group(res: xr.Dataset, label: str) -> np.ndarray:
+    """Positions of the runs of the group `label` in a merged per-run + per-group result
+    (`merge_per_run`); every run for an ungrouped one."""
+    n = res.sizes.get(RUN, 1)
+    if not label or "group_of_run" not in res.coords:
+        return np.arange(n)
+    return np.flatnonzero(res["group_of_run"].to_numpy() == label)
 
 
 def merge_per_run(per_run: xr.Dataset, grouped: xr.Dataset, by: str | None) -> xr.Dataset:

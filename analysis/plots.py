@@ -64,13 +64,13 @@ def _axes(ax):
     return ax
 
 
-def _runs_text(n: int) -> str:
+def runs_text(n: int) -> str:
     return f"n = {n} run{'s' if n != 1 else ''}"
 
 
 def group_label(label: str, n: int) -> str:
     """Legend text of a group: ``"β = 20°, rotation off (n = 4 runs)"``."""
-    return f"{label} ({_runs_text(n)})" if label else _runs_text(n)
+    return f"{label} ({runs_text(n)})" if label else runs_text(n)
 
 
 def _fmt(v) -> str:
@@ -259,10 +259,10 @@ def plot_fit(fit: xr.Dataset, points: xr.Dataset | None = None, ax=None, *,
                     linewidth=0.8, zorder=2)
     windows_t = []
     for glabel, n, sub in ens.group_rows(fit):
-        runs_of = _runs_of_group(fit, sub, glabel)
-        x0 = _nan_reduce(np.nanmin, fit["x_start"].to_numpy()[runs_of])
-        x1 = _nan_reduce(np.nanmax, fit["x_end"].to_numpy()[runs_of])
-        t1 = _nan_reduce(np.nanmax, fit["t_end"].to_numpy()[runs_of])
+        runs_of = ens.runs_of_group(fit, glabel)
+        x0 = nan_reduce(np.nanmin, fit["x_start"].to_numpy()[runs_of])
+        x1 = nan_reduce(np.nanmax, fit["x_end"].to_numpy()[runs_of])
+        t1 = nan_reduce(np.nanmax, fit["t_end"].to_numpy()[runs_of])
         name = group_label(glabel, n)
         if not np.isfinite(x1):
             continue
@@ -291,17 +291,10 @@ def plot_fit(fit: xr.Dataset, points: xr.Dataset | None = None, ax=None, *,
     return ax
 
 
-def _nan_reduce(func, values) -> float:
+def nan_reduce(func, values) -> float:
+    """`func` (np.nanmin, ...) of `values`, NaN when none is finite (without a warning)."""
     values = np.asarray(values, dtype=float)
     return float(func(values)) if np.isfinite(values).any() else np.nan
-
-
-def _runs_of_group(fit: xr.Dataset, sub: xr.Dataset, label: str) -> np.ndarray:
-    """Positions of the runs of one group in a merged per-run + per-group fit result."""
-    n = fit.sizes.get("run", 1)
-    if not label or "group_of_run" not in fit.coords:
-        return np.arange(n)
-    return np.flatnonzero(fit["group_of_run"].to_numpy() == label)
 
 
 def plot_scalar(res: xr.Dataset, ax=None, *, x: str | None = None, label: str | None = None,
