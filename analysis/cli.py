@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import pathlib
 import sys
 import warnings
@@ -148,6 +149,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             return COMMANDS[args.command](ds, args)
         finally:
             ds.close()
+    except BrokenPipeError:  # stdout closed early (`| head`): the files are written
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     except CLIError as err:
         return _fail(str(err))
     except FileNotFoundError as err:
