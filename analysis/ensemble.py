@@ -18,6 +18,7 @@ import xarray as xr
 
 from analysis.errors import AnalysisError
 from datasets import identity, schema
+from datasets.reader import run_coordinates
 
 RUN, TIME = schema.RUN, schema.TIME
 GROUP = "group"  # dimension of grouped results
@@ -54,23 +55,16 @@ def as_runs(ds: xr.Dataset) -> xr.Dataset:
     out = ds.expand_dims({RUN: [str(ds.attrs["run_id"])]} if "run_id" in ds.attrs else RUN)
     if "run_id" not in ds.attrs:
         return out
-    attrs = ds.attrs
-    found = {**identity.run_identity(attrs), "path": str(ds.encoding.get("source", "")),
-             "n_records": int(ds.sizes.get(TIME, 0))}
-    for coord, attr in schema.RUN_COORDINATES.items():
-        found[coord] = np.asarray(attrs.get(attr, "" if coord == "run_status" else np.nan)
-                                  ).item()
-    for name, value in identity.scene_parameters(attrs).items():
-        found[name] = str(value) if isinstance(value, str) else np.asarray(value).item()
+    found = run_coordinates(ds.attrs, ds.encoding.get("source", ""), ds.sizes)
     return out.assign_coords({c: (RUN, [v]) for c, v in found.items() if c not in ds.coords})
 
 
 def series(da: xr.DataArray) -> xr.DataArray:
     """A per-record series of many runs as one dask chunk along ``run``.
 
-    The reader gives each run its own chunk; for the small ``(run, time)`` scalars
-    (``mean_vx``, heights, distances: 8 bytes a record) that would make every later
-    operation one tiny task per run, and scheduling them costs more than the arithmetic.
+    The small ``(run, time)`` scalars (``mean_vx``, heights, distances: 8 bytes a record)
+    split over several chunks (any ``chunks`` a caller gave the reader) would make every
+    later operation many tiny tasks, and scheduling them costs more than the arithmetic.
     """
     if RUN in da.dims and da.chunks is not None:
         return da.chunk({RUN: -1})

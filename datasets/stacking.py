@@ -123,9 +123,9 @@ def _read_block(path: str, name: str, ranges: list[tuple[int, int]]) -> np.ndarr
     """A hyperslab of one numeric variable through h5py's low-level API (a third cheaper
     than ``File(path)[name][slices]``, which matters at thousands of reads); None when the
     file holds fewer rows than asked (then `_read` pads them)."""
-    fapl = h5py.h5p.create(h5py.h5p.FILE_ACCESS)
-    fapl.set_fclose_degree(h5py.h5f.CLOSE_STRONG)
-    fid = h5py.h5f.open(path.encode(), h5py.h5f.ACC_RDONLY, fapl=fapl)
+    # h5py's default file access (HDF5 refuses a second open of a file with another close
+    # degree); the file closes when this function's identifiers go
+    fid = h5py.h5f.open(path.encode(), h5py.h5f.ACC_RDONLY)
     try:
         dset = h5py.h5d.open(fid, name.encode())
         space = dset.get_space()
