@@ -10,6 +10,7 @@ name, ``.nc`` by default or ``.csv``)::
     chute-analyze fit runs/b*.nc --by beta_deg --data-format csv
     chute-analyze snapshot runs/b17.nc --times 10 400 --animate figs/b17.gif
     chute-analyze summary runs/single_D*.nc --by d_large
+    chute-analyze figure 4 runs/beta/*.nc --out figs/fig04.png
 
 Errors (no matching files, a bad file, runs that cannot be combined, a missing variable)
 are one line on stderr and exit status 2.
@@ -126,6 +127,28 @@ def _parser() -> argparse.ArgumentParser:
     sp.add_argument("--frames", type=int, default=None,
                     help="animate this many evenly spaced records (default all)")
 
+    sp = sub.add_parser("figure", help="draw one of the paper's figures (1-13) as "
+                                       "analysis.figures draws it",
+                        description="Draw paper figure N from run files, as the "
+                                    "reproduction script draws it (analysis.figures.figNN), "
+                                    "and write the numbers drawn beside it.")
+    sp.add_argument("number", type=int, choices=range(1, 14), metavar="N",
+                    help="figure number, 1-13")
+    sp.add_argument("files", nargs="+", metavar="FILE", help="run files or glob patterns")
+    sp.add_argument("--out", type=pathlib.Path, default=None,
+                    help="figure path (default ./figNN.<format>); the numbers go beside it")
+    sp.add_argument("--format", choices=FIG_FORMATS, default=None)
+    sp.add_argument("--data-format", choices=DATA_FORMATS, default="netcdf")
+    sp.add_argument("--by", default=None, metavar="PARAM",
+                    help="group on this parameter instead of the figure's own (beta for "
+                         "Figs. 1, 3, 4, 12, 13; rotation for 7-9; d_small_min for 10; D for "
+                         "11)")
+    sp.add_argument("--run", default="0", help="Figs. 5, 6: run position or run_id")
+    sp.add_argument("--time", type=float, default=None,
+                    help="Figs. 5, 6: time of the snapshot (default: early / last record)")
+    sp.add_argument("--skip-bad", action="store_true",
+                    help="leave out files that cannot be read instead of stopping")
+
     sp = common("summary", "one line per run plus segregation time and climb rate by group "
                            "(Fig. 11)")
     sp.add_argument("--fraction", type=float, default=0.9,
@@ -178,7 +201,7 @@ def _open(args) -> xr.Dataset:
     for w in caught:
         print(f"{PROG}: warning: {w.message}", file=sys.stderr)
     print(f"{ens.n_runs(ds)} run(s), {ds.sizes.get('time', 0)} records")
-    if args.by is None and args.command not in ("snapshot", "summary"):
+    if args.by is None and args.command not in ("snapshot", "summary", "figure"):
         found = ens.groups(ens.as_runs(ds))
         if len(found) > 1:
             print(f"note: the runs belong to {len(found)} scenes, averaged separately: "
@@ -191,7 +214,8 @@ def _open(args) -> xr.Dataset:
 
 
 def _paths(args) -> tuple[pathlib.Path, pathlib.Path]:
-    out = args.out or pathlib.Path(f"{args.command}.{args.format or 'png'}")
+    name = f"fig{args.number:02d}" if args.command == "figure" else args.command
+    out = args.out or pathlib.Path(f"{name}.{args.format or 'png'}")
     fmt = args.format or (out.suffix[1:].lower() if out.suffix[1:].lower() in FIG_FORMATS
                           else "png")
     fig_path = out.with_suffix(f".{fmt}")
@@ -664,6 +688,30 @@ def _summary_series(runs, per_run, seg, fraction, axes, max_runs: int = 20) -> N
                   title_fontsize="x-small")
 
 
+def cmd_figure(ds: xr.Dataset, args) -> int:
+    from analysis import figures
+
+    kw = {}
+    if args.by is not None:
+        if args.number in (2, 5, 6):
+            raise CLIError(f"figure {args.number} draws one scene: --by does not apply")
+        kw["by"] = args.by
+    if args.number in (5, 6):
+        kw["run"] = int(args.run) if args.run.lstrip("-").isdigit() else args.run
+        kw["time"] = args.time
+    ax, data = figures.figure(args.number, ds, **kw)
+    lines = [ax.get_title().replace("\n", "; ")]
+    if ens.GROUP in data.dims:
+        runs = data["n_runs"].to_numpy() if "n_runs" in data.coords else [""] * data.sizes[
+            ens.GROUP]
+        lines += [f"- {label} ({plots.runs_text(int(n))})" if n != "" else f"- {label}"
+                  for label, n in zip(data[ens.GROUP].to_numpy(), runs)]
+    if "verdict" in data:
+        lines.append("sqrt law: " + "; ".join(str(v) for v in np.atleast_1d(
+            data["verdict"].to_numpy())))
+    return _finish(ax.figure, data, args, "\n".join(lines))
+
+
 def _compute(*objs):
     """Compute lazy results, one `.compute()` each.
 
@@ -680,6 +728,7 @@ COMMANDS = {
     "fit": cmd_fit,
     "snapshot": cmd_snapshot,
     "summary": cmd_summary,
+    "figure": cmd_figure,
 }
 
 

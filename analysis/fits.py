@@ -86,7 +86,9 @@ def linear_fit(x: xr.DataArray, y: xr.DataArray, mask: xr.DataArray | None = Non
     -------
     xarray.Dataset
         ``slope``, ``intercept``, ``slope_se``, ``intercept_se`` (standard errors from the
-        residual variance with n - 2 degrees of freedom; NaN for n < 3) and ``n_points``.
+        residual variance with n - 2 degrees of freedom; NaN for n < 3), ``r2`` (the
+        fraction of the variance of y the line explains, 1 - SS_res / SS_tot) and
+        ``n_points``.
     """
     use = x.notnull() & y.notnull()
     if mask is not None:
@@ -100,12 +102,15 @@ def linear_fit(x: xr.DataArray, y: xr.DataArray, mask: xr.DataArray | None = Non
     sxx = sxx.where(sxx > 0)
     slope = (dx * (y - ym)).sum(dim) / sxx
     intercept = ym - slope * xm
-    s2 = ((y - intercept - slope * x).where(use) ** 2).sum(dim) / (n - 2).where(n >= 3)
+    ss_res = ((y - intercept - slope * x).where(use) ** 2).sum(dim)
+    ss_tot = ((y - ym).where(use) ** 2).sum(dim)
+    s2 = ss_res / (n - 2).where(n >= 3)
     return xr.Dataset({
         "slope": slope,
         "intercept": intercept,
         "slope_se": np.sqrt(s2 / sxx),
         "intercept_se": np.sqrt(s2 * (1.0 / nn + xm ** 2 / sxx)),
+        "r2": (1.0 - ss_res / ss_tot.where(ss_tot > 0)).where(n >= 3),
         "n_points": n,
     })
 
@@ -114,7 +119,8 @@ def linear_fit(x: xr.DataArray, y: xr.DataArray, mask: xr.DataArray | None = Non
 
 
 def fit_data(ds: xr.Dataset, *, stat: str = "mean", relative: bool = True,
-             fraction: float = 0.9, reference: str = "plateau", x_min: float = 0.0
+             fraction: float = windows.REACH_FRACTION, reference: str = "plateau",
+             x_min: float = 0.0
              ) -> xr.Dataset:
     """The points a sqrt-law or power-law fit uses, per run, and whether a fit applies.
 
@@ -216,7 +222,8 @@ def _gufunc_kw(name: str, size: int) -> dict:
 
 
 def sqrt_law(ds: xr.Dataset, *, stat: str = "mean", relative: bool = True,
-             fraction: float = 0.9, reference: str = "plateau", x_min: float = 0.0,
+             fraction: float = windows.REACH_FRACTION, reference: str = "plateau",
+             x_min: float = 0.0,
              n_boot: int = 1000, seed: int = 0, by: str | None = None) -> xr.Dataset:
     """Least-squares fit of ``h = alpha * sqrt(x)`` per run and over each group of runs.
 
@@ -379,7 +386,8 @@ def _sqrt_pooled(x, h, use, alpha_se, n_boot, seed):
 
 
 def power_law(ds: xr.Dataset, *, stat: str = "mean", relative: bool = True,
-              fraction: float = 0.9, reference: str = "plateau", x_min: float = 0.0,
+              fraction: float = windows.REACH_FRACTION, reference: str = "plateau",
+             x_min: float = 0.0,
               method: str = "curve_fit", n_boot: int = 200, seed: int = 0,
               by: str | None = None) -> xr.Dataset:
     """Fit ``h = a * x**b`` with a free exponent, per run and pooled over each group.
@@ -617,7 +625,8 @@ def z_critical(n_independent: float) -> float:
 
 
 def rise_rate(ds: xr.Dataset, *, stat: str = "mean", t_min: float | None = None,
-              t_max: float | None = None, stop_fraction: float | None = 0.9,
+              t_max: float | None = None,
+              stop_fraction: float | None = windows.REACH_FRACTION,
               reference: str = "surface", by: str | None = None) -> xr.Dataset:
     """Climb rate of the large grains: slope of height against time (paper Fig. 11).
 
@@ -643,7 +652,8 @@ def rise_rate(ds: xr.Dataset, *, stat: str = "mean", t_min: float | None = None,
     -------
     xarray.Dataset, lazy
         Per run (run): ``rate`` [small-grain diameters per reduced time], ``rate_se``
-        (least-squares error), ``intercept``, ``n_points``, ``t_end``. Ensemble ([by]):
+        (least-squares error), ``intercept``, ``r2`` (how straight the climb is: the
+        fraction of the height variance the line explains), ``n_points``, ``t_end``. Ensemble ([by]):
         ``rate_mean``, ``rate_sem`` (run-to-run standard error), ``n``.
     """
     runs = ens.as_runs(ds)
@@ -664,6 +674,8 @@ def rise_rate(ds: xr.Dataset, *, stat: str = "mean", t_min: float | None = None,
             long_name="least-squares error of the rate (records taken as independent)",
             units="1"),
         "intercept": fit["intercept"].assign_attrs(units="1"),
+        "r2": fit["r2"].assign_attrs(long_name="fraction of the height variance a straight "
+                                               "climb explains (R^2)"),
         "n_points": fit["n_points"],
         "t_end": t.where(use & h.notnull()).max(TIME).assign_attrs(units="1"),
     })

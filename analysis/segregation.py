@@ -385,7 +385,8 @@ def _rise_1d(h: np.ndarray, t: np.ndarray) -> np.ndarray:
     return out
 
 
-def completion_time(ds: xr.Dataset, *, fraction: float = 0.9, reference: str = "surface",
+def completion_time(ds: xr.Dataset, *, fraction: float = windows.REACH_FRACTION,
+                    reference: str = "surface",
                     stat: str = "mean") -> xr.DataArray:
     """First time the large grains' height reaches a fraction of its target, per run.
 
@@ -440,7 +441,8 @@ def completion_time(ds: xr.Dataset, *, fraction: float = 0.9, reference: str = "
                           comment="first record meeting the rule; NaN: never met", **extra)
 
 
-def segregation_time(ds: xr.Dataset, *, fraction: float = 0.9, reference: str = "surface",
+def segregation_time(ds: xr.Dataset, *, fraction: float = windows.REACH_FRACTION,
+                     reference: str = "surface",
                      stat: str = "mean", by: str | None = None) -> xr.Dataset:
     """Segregation time per run and its ensemble mean over runs (by group).
 

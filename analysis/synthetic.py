@@ -6,8 +6,11 @@ A `SyntheticRun` describes a run whose observables follow closed forms (no dynam
   ``x(t) = U (t - tau (1 - exp(-t / tau)))``;
 - mean large-grain height ``H(t) = min(h0 + alpha sqrt(x(t)), h_top)`` (the sqrt law), or
   ``min(h0 + rise_rate t, h_top)`` when `rise_rate` is set (a steady climb, paper Fig. 11);
-- layer profiles ``vx_layer = shear_rate * z`` and ``omega_layer = spin`` below the surface,
-  empty layers (count 0, NaN values) above it;
+- layer profiles ``vx_layer = shear_rate * z`` (or, with `shear_length` set, the shear rate
+  falling with height: ``shear_rate * l (1 - exp(-z / l))``) and ``omega_layer = spin``
+  (times ``1 + spin_base_peak exp(-z / 2) + spin_surface_peak exp(-(surface - z) / 2)``:
+  peaks at the base and at the surface) below the surface, empty layers (count 0, NaN
+  values) above it;
 - optional Gaussian noise of standard deviation `noise` on heights, speed and profiles.
 
 Per-grain series (``grain_fields``) are illustrative only: grains sit on a lattice and drift
@@ -37,7 +40,8 @@ SETTLE_STEPS = 20_000
 
 # Fields of SyntheticRun that plant the observables (the "physics" of a synthetic run).
 _PLANTED = ("surface", "shear_rate", "spin", "speed", "spinup_time", "alpha", "h0", "h_top",
-            "rise_rate", "noise", "n_layer")
+            "rise_rate", "noise", "n_layer", "shear_length", "spin_base_peak",
+            "spin_surface_peak")
 
 
 @dataclass(frozen=True)
@@ -67,6 +71,10 @@ class SyntheticRun:
         Surface height (constant).
     shear_rate, spin : float
         Planted profile slope d vx / d z and constant angular velocity.
+    shear_length : float, optional
+        Height over which the shear rate falls (None: a constant shear rate).
+    spin_base_peak, spin_surface_peak : float
+        Relative size of the spin peaks at the base and at the surface (0: none).
     speed, spinup_time : float
         Final flow speed U and its spin-up time tau.
     alpha, h0, h_top : float
@@ -98,6 +106,9 @@ class SyntheticRun:
     surface: float = 30.0
     shear_rate: float = 0.1
     spin: float = -0.05
+    shear_length: float | None = None
+    spin_base_peak: float = 0.0
+    spin_surface_peak: float = 0.0
     speed: float = 3.0
     spinup_time: float = 10.0
     alpha: float = 0.5
@@ -143,6 +154,19 @@ class SyntheticRun:
         else:
             h = self.h0 + self.alpha * np.sqrt(self.distance(t))
         return np.minimum(h, self.top)
+
+    def vx_profile(self, z):
+        """Planted layer-averaged flow speed at heights `z` (noise-free)."""
+        z = np.asarray(z, dtype=float)
+        if self.shear_length is None:
+            return self.shear_rate * z
+        return self.shear_rate * self.shear_length * (1.0 - np.exp(-z / self.shear_length))
+
+    def spin_profile(self, z):
+        """Planted layer-averaged angular velocity at heights `z` (noise-free)."""
+        z = np.asarray(z, dtype=float)
+        return self.spin * (1.0 + self.spin_base_peak * np.exp(-z / 2.0)
+                            + self.spin_surface_peak * np.exp(-(self.surface - z) / 2.0))
 
     def min_height(self, t):
         """Minimum large-grain height: trails H(t) by a gap that closes at the top."""
@@ -285,7 +309,7 @@ class SyntheticRun:
                 "max_overlap": 0.01,
                 "neighbor_rebuilds": 5,
                 "profile_steps": profile_steps if t > 0 else 0,
-                "vx_layer": np.where(filled, self.shear_rate * z + noise(z.shape), np.nan),
+                "vx_layer": np.where(filled, self.vx_profile(z) + noise(z.shape), np.nan),
                 "count_layer": np.where(filled, self.n_grain / n_filled, 0.0),
                 "count_large_layer": np.where(
                     (z - self.layer_width / 2 <= h) & (h < z + self.layer_width / 2),
@@ -294,7 +318,8 @@ class SyntheticRun:
             }
             if self.rotation:
                 rec["rotational_energy"] = 0.01 * self.n_grain
-                rec["omega_layer"] = np.where(filled, self.spin + noise(z.shape), np.nan)
+                rec["omega_layer"] = np.where(filled, self.spin_profile(z) + noise(z.shape),
+                                              np.nan)
             y = y0.copy()
             y[large] = h + offsets * (h - hmin)
             vx = v * y / ybar

@@ -20,7 +20,15 @@ Thresholds
 - `Z_PLATEAU`: the last part of a climb is flat within its noise (a plateau);
 - `MIN_INDEPENDENT`: fewest independent points (records over the autocorrelation time) a
   fit window should hold;
-- `Z_SQRT`: the free exponent is consistent with 1/2 within this many standard errors.
+- `Z_SQRT`: the free exponent is consistent with 1/2 within this many standard errors;
+- `REACH_FRACTION`: segregation reached (the mean large-grain height at this fraction of
+  the surface height; also the end of a climb in the fits); `REACH_FRACTION_LOWEST` the same
+  for the lowest large grain;
+- `EARLY_FRACTION`: the early window of a climb (its initial rate, `early_end`);
+- `STEADY_R2`: a climb is steady (not fluctuating) when a straight line explains this
+  fraction of its variance;
+- `Z_DIFFERENCE`, `MIN_RUNS`: a difference between two ensembles is significant beyond
+  this many standard errors, and needs at least this many runs on each side.
 
 Errors of time series account for the correlation of successive records through the
 integrated autocorrelation time `integrated_time` (Geyer's initial positive sequence
@@ -55,6 +63,18 @@ Z_PLATEAU = 2.0
 MIN_INDEPENDENT = 10.0
 #: The sqrt law is consistent with the data when |b - 1/2| <= Z_SQRT standard errors.
 Z_SQRT = 2.0
+#: Segregation reached: the mean large-grain height at this fraction of the surface height.
+REACH_FRACTION = 0.9
+#: The lowest large grain reached the top: its height at this fraction of the surface height.
+REACH_FRACTION_LOWEST = 0.75
+#: Early window of a climb: the first this fraction of the shortest run of a comparison.
+EARLY_FRACTION = 0.25
+#: A climb is steady when a straight line in time explains this fraction of its variance.
+STEADY_R2 = 0.8
+#: A difference between two ensembles is significant beyond this many standard errors ...
+Z_DIFFERENCE = 2.0
+#: ... and needs at least this many runs on each side (a run-to-run error).
+MIN_RUNS = 2
 
 RULES = {
     "after_tilt": "records with time >= 0 (the tilt); the settling phase is never used",
@@ -83,6 +103,20 @@ RULES = {
                      f"law can only be rejected, beyond the 97.5% quantile of Student's t "
                      f"with n_independent - 2 degrees of freedom, and is otherwise "
                      f"inconclusive"),
+    "reached": (f"segregation reached: the first record where the mean large-grain height "
+                f"is at least {REACH_FRACTION:g} of the surface height (never: not reached "
+                f"within the run)"),
+    "reached_lowest": (f"the lowest large grain reached the top: its height at least "
+                       f"{REACH_FRACTION_LOWEST:g} of the surface height"),
+    "early": (f"the early window: from the tilt to {EARLY_FRACTION:g} of the duration of "
+              f"the shortest run compared, and for each run at most until it reaches "
+              f"{REACH_FRACTION:g} of the surface height"),
+    "steady": (f"a climb is steady when a straight line in time explains at least "
+               f"{STEADY_R2:g} of the variance of the height (R^2), from the tilt to the "
+               f"first arrival at {REACH_FRACTION:g} of the surface height"),
+    "difference": (f"a difference between two ensembles is significant beyond "
+                   f"{Z_DIFFERENCE:g} standard errors (run-to-run errors, added in "
+                   f"quadrature), with at least {MIN_RUNS} runs on each side"),
     "autocorrelation_time": ("tau = 1 + 2 sum of the autocorrelations rho_k, summed in pairs "
                              "while the pair sums stay positive (Geyer's initial positive "
                              "sequence), at least 1"),
@@ -133,6 +167,15 @@ def tail_mask(da: xr.DataArray, blocks: int = 1) -> xr.DataArray:
 def tail_mean(da: xr.DataArray) -> xr.DataArray:
     """Mean of each run of `da` over its steady tail (lazy)."""
     return da.where(tail_mask(da)).mean(TIME)
+
+
+def early_end(ds: xr.Dataset) -> float:
+    """End of the early window of the runs of `ds` (`RULES["early"]`): `EARLY_FRACTION` of
+    the duration of the shortest run after the tilt [reduced time since the tilt]; NaN
+    without records after the tilt."""
+    ends = np.atleast_1d(last_time(after_tilt(ds)[SPINUP_VARIABLE]).to_numpy())
+    ends = ends[np.isfinite(ends)]
+    return float(EARLY_FRACTION * ends.min()) if ends.size else float("nan")
 
 
 def last_time(da: xr.DataArray) -> xr.DataArray:

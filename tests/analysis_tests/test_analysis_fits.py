@@ -89,3 +89,31 @@ def test_rise_rate_against_d_large(opened, climb_runs):
     # The fit stops once the grain reaches 90 % of the surface height.
     fast = res["t_end"].where(res["d_large_of_run"] == 4.0, drop=True)
     assert (fast < (0.9 * 30.0 - 3.0) / 0.08 + 4.0 + 1e-9).all()
+
+
+def test_linear_fit_r2_is_the_explained_variance():
+    t = xr.DataArray(np.arange(50.0), dims="time")
+    line = fits.linear_fit(t, 2.0 + 0.5 * t)
+    assert float(line["r2"]) == pytest.approx(1.0)
+    noise = xr.DataArray(np.random.default_rng(0).normal(size=50), dims="time")
+    flat = fits.linear_fit(t, noise)
+    assert 0.0 <= float(flat["r2"]) < 0.3  # R² of a line through 50 draws of noise: ~1/25
+
+
+def test_rise_rate_r2_tells_a_steady_climb_from_noise(opened, tmp_path):
+    steady = synthetic.SyntheticRun(n_large=1, rise_rate=0.03, h0=3.0, noise=0.3, n_small=40,
+                                    n_layer=36, n_time=51, grain_fields=())
+    flat = synthetic.SyntheticRun(n_large=1, rise_rate=0.0, h0=3.0, noise=0.3, n_small=40,
+                                  n_layer=36, n_time=51, grain_fields=(), d_large=2.5)
+    paths = synthetic.write_runs(tmp_path, [steady, flat])
+    r2 = fits.rise_rate(opened.runs(paths))["r2"].compute().to_numpy()
+    assert r2[0] > 0.9 and r2[1] < 0.2
+
+
+def test_early_window_is_a_fraction_of_the_shortest_run(opened, tmp_path):
+    from analysis import windows
+
+    runs = [synthetic.SyntheticRun(t_end=t, n_time=41, n_small=40, grain_fields=(), seed=k)
+            for k, t in enumerate((400.0, 200.0))]
+    ds = opened.runs(synthetic.write_runs(tmp_path, runs))
+    assert windows.early_end(ds) == pytest.approx(windows.EARLY_FRACTION * 200.0)
