@@ -1,9 +1,11 @@
-"""The whole paper pipeline in quick mode, made smaller still: 13 figures and a report whose
-rows carry numbers and computed verdicts."""
+"""The whole paper pipeline in quick mode, made smaller still: 13 figures at the paper's
+parameters and 13 at the shifted slopes, and a report whose claims carry numbers and
+computed verdicts, with the cost of each sweep."""
 
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -11,32 +13,45 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def test_reproduce_paper_quick_writes_13_figures_and_the_report(tmp_path):
+def _run(tmp_path, *extra):
     figs, report = tmp_path / "figures", tmp_path / "results" / "report.md"
     cmd = [sys.executable, str(ROOT / "scripts" / "reproduce_paper.py"), "--quick",
            "--runs", str(tmp_path / "runs"), "--figures", str(figs), "--report", str(report),
            "--workers", "2", "--seeds", "2", "--set", "protocol.settle_steps=2000",
-           "--set", "protocol.steps=4000"]
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300,
-                         env={**__import__("os").environ, "MPLBACKEND": "Agg"})
+           "--set", "protocol.steps=4000", *extra]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=400,
+                         env={**os.environ, "MPLBACKEND": "Agg"})
+    return res, figs, report
+
+
+def test_reproduce_paper_quick_writes_both_settings_and_the_report(tmp_path):
+    res, figs, report = _run(tmp_path)
     assert res.returncode == 0, res.stderr[-3000:]
     for k in range(1, 14):
-        p = figs / f"fig{k:02d}.png"
-        assert p.exists() and p.stat().st_size > 10_000, p
+        for suffix in ("", "_shifted"):
+            p = figs / f"fig{k:02d}{suffix}.png"
+            assert p.exists() and p.stat().st_size > 10_000, p
     text = report.read_text()
-    rows = json.loads(report.with_suffix(".json").read_text())
-    claims = " ".join(r["claim"] for r in rows)
-    for needle in ("all but the smallest", "faster for larger", "saturates", "√x",
-                   "Without rotation segregation", "flow is (substantially) faster",
-                   "Fig. 9", "Polydisperse", "single large grain", "near zero at the base",
-                   "Angular velocity", "30 high"):
-        assert needle in claims, needle
-    for r in rows:
-        assert r["verdict"] in ("reproduced", "not reproduced", "inconclusive")
-        assert any(ch.isdigit() for ch in r["numbers"]), r
-    assert "±" in text and "Quick mode" in text and "## Conventions" in text
+    doc = json.loads(report.with_suffix(".json").read_text())
+    keys = {c["key"] for c in doc["claims"]}
+    assert len(keys) == 18
+    for setting in ("paper", "shifted"):
+        rows = [c for c in doc["claims"] if c["setting"] == setting]
+        assert {c["key"] for c in rows} == keys
+        for c in rows:
+            assert c["verdict"] in ("reproduced", "not reproduced", "inconclusive")
+            assert any(ch.isdigit() for ch in c["measured"]), c
+            assert c["rule"]
+    assert "β = 17" in doc["parameters"]["paper"] and "β = 25" in doc["parameters"]["shifted"]
+    assert "Quick mode" in text and "±" in text and "## Cost" in text
+    # the cost of each sweep: runs computed, steps, core-seconds; β = 20 with rotation and
+    # the monodisperse runs at 20 are the beta sweep's runs (linked, not run again)
+    cost = {r["sweep"]: r for r in doc["cost"]}
+    assert cost["rotation"]["linked"] == 2 and cost["polydisperse"]["linked"] == 2
+    assert all(r["steps"] > 0 and r["core_s"] > 0 for r in doc["cost"])
     # a second call reuses every run
-    again = subprocess.run(cmd, capture_output=True, text=True, timeout=300,
-                           env={**__import__("os").environ, "MPLBACKEND": "Agg"})
+    again, _, _ = _run(tmp_path, "--only", "beta", "rotation", "--settings", "paper")
     assert again.returncode == 0, again.stderr[-3000:]
-    assert "'completed': 0," in report.read_text() and "failed: 0" in report.read_text()
+    doc = json.loads(report.with_suffix(".json").read_text())
+    assert sum(r["computed"] + r["piles"] for r in doc["cost"]) == 0
+    assert "What changed since the previous report" in report.read_text()
