@@ -41,7 +41,7 @@ SETTLE_STEPS = 20_000
 # Fields of SyntheticRun that plant the observables (the "physics" of a synthetic run).
 _PLANTED = ("surface", "shear_rate", "spin", "speed", "spinup_time", "alpha", "h0", "h_top",
             "rise_rate", "noise", "n_layer", "shear_length", "spin_base_peak",
-            "spin_surface_peak")
+            "spin_surface_peak", "layering")
 
 
 @dataclass(frozen=True)
@@ -75,6 +75,9 @@ class SyntheticRun:
         Height over which the shear rate falls (None: a constant shear rate).
     spin_base_peak, spin_surface_peak : float
         Relative size of the spin peaks at the base and at the surface (0: none).
+    layering : float
+        Relative amplitude of a density modulation with the row spacing of a hexagonal
+        pile, sqrt(3)/2, in ``area_fraction_layer`` (0: uniform).
     speed, spinup_time : float
         Final flow speed U and its spin-up time tau.
     alpha, h0, h_top : float
@@ -109,6 +112,7 @@ class SyntheticRun:
     shear_length: float | None = None
     spin_base_peak: float = 0.0
     spin_surface_peak: float = 0.0
+    layering: float = 0.0
     speed: float = 3.0
     spinup_time: float = 10.0
     alpha: float = 0.5
@@ -314,7 +318,8 @@ class SyntheticRun:
                 "count_large_layer": np.where(
                     (z - self.layer_width / 2 <= h) & (h < z + self.layer_width / 2),
                     float(self.n_large), 0.0),
-                "area_fraction_layer": np.where(filled, 0.8, 0.0),
+                "area_fraction_layer": np.where(filled, 0.8 * (1.0 + self.layering * np.cos(
+                    2.0 * np.pi * z / (np.sqrt(3.0) / 2.0))), 0.0),
             }
             if self.rotation:
                 rec["rotational_energy"] = 0.01 * self.n_grain
