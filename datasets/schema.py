@@ -24,7 +24,12 @@ Versions (readers accept every 1.x file):
   it); the global attribute ``scene_key`` (`datasets.identity`) is required. A run
   derived from another run file names it in ``parent_run_id`` and ``parent_path``; one
   that starts from that file's state at a time also has ``parent_time`` (a rerun of the
-  parent's scene from scratch has none).
+  parent's scene from scratch has none). A run whose settling was shared with other runs
+  (a settle-once sweep) names the settled pile it started from in ``pile_run_id`` and
+  ``pile_path`` (provenance only: it is the same trajectory as the run that settles
+  itself). A run continued (extended) from a state saved by other software or on another
+  machine says how in ``inexact_continuation``. Event kind ``extend``: the run was
+  continued for more measured steps in the same file.
 """
 
 from __future__ import annotations
@@ -56,6 +61,7 @@ EVENT_KINDS = {
     "restart": 5,
     "run_end": 6,
     "warning": 7,
+    "extend": 8,
 }
 
 # Values of the global `run_status` attribute. A failed run is "failed: <reason>".
@@ -231,7 +237,8 @@ DEFAULTED_ATTRS = ("title", "institution", "source", "references", "comment",
 # Further global attributes a caller may add (ACDD-style discovery metadata, provenance).
 OPTIONAL_ATTRS = ("summary", "keywords", "license", "creator_name", "creator_email",
                   "project", "acknowledgement", "resumed_from", "date_modified",
-                  "parent_run_id", "parent_path", "parent_time")
+                  "parent_run_id", "parent_path", "parent_time",
+                  "pile_run_id", "pile_path", "inexact_continuation")
 
 
 def parse_schema_version(text: str) -> tuple[int, int]:

@@ -15,9 +15,11 @@ the end. After every signal the script checks the files left behind:
 
 and at the end of the trial that the resumed dataset equals an uninterrupted run of the
 same scene bit for bit in every variable (the event log: equal once its "restart" entries
-are taken out, and it has one per resume), and that no ``.part``, checkpoint, temporary or
-lock file is left. Prints one line per signal and a summary; exit status 1 if any check
-failed. The tests (tests/sim_tests/test_kill.py) import this file.
+are taken out, and it has one per resume), that the completed run kept its final state
+(``.ckpt``) and that no ``.part``, temporary or lock file is left. Prints one line per
+signal and a summary; exit status 1 if any check failed. The tests
+(tests/sim_tests/test_kill.py, test_restart.py) import this file for `compare_runs`; they
+stop runs at named moments instead (`sim.faults`), this script at random ones.
 """
 
 from __future__ import annotations
@@ -38,6 +40,11 @@ import netCDF4
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from datasets import schema  # noqa: E402
+from sim.runfiles import RunFiles  # noqa: E402
 
 # About 200 grains, 1000 settling and 4000 measured steps, a record every 100 steps and a
 # checkpoint every 5 records: 1-3 s a run, so that kills land in every phase.
@@ -46,9 +53,11 @@ SCENE_ARGS = ["--set", "grains.n_small=200", "--set", "grains.n_large=4",
               "--set", "protocol.settle_steps=1000", "--steps", "4000",
               "--set", "output.interval=100", "--seed", "3"]
 CHECKPOINT_EVERY = 5
-RESTART_KIND = 5  # datasets.schema.EVENT_KINDS["restart"]
-# Attributes that may differ: when and by which command line (the output name) it ran.
-IGNORED_ATTRS = frozenset({"date_created", "date_modified", "history", "command_line"})
+RESTART_KIND = schema.EVENT_KINDS["restart"]
+# Attributes that may differ: when and by which command line (the output name) it ran, and
+# the id every run file has of its own.
+IGNORED_ATTRS = frozenset({"date_created", "date_modified", "history", "command_line",
+                           "run_id"})
 SIGNALS = {"KILL": signal.SIGKILL, "INT": signal.SIGINT, "TERM": signal.SIGTERM}
 
 
@@ -167,9 +176,11 @@ def _same(a, b) -> bool:
     return a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
 
 
-def compare_runs(ref: Path, got: Path, *, ignored_attrs=IGNORED_ATTRS) -> list[str]:
-    """Differences of `got` from `ref`: every variable bit for bit, the event log without
-    its restart entries, the dimensions and the global attributes (but `ignored_attrs`)."""
+def compare_runs(ref: Path, got: Path, *, ignored_attrs=IGNORED_ATTRS,
+                 events: bool = True, variables=None) -> list[str]:
+    """Differences of `got` from `ref`: every variable bit for bit (or those named in
+    `variables`), the event log without its restart entries (none of it if not `events`),
+    the dimensions and the global attributes (but `ignored_attrs`)."""
     out = []
     with netCDF4.Dataset(ref) as a, netCDF4.Dataset(got) as b:
         a.set_auto_mask(False)
@@ -182,11 +193,17 @@ def compare_runs(ref: Path, got: Path, *, ignored_attrs=IGNORED_ATTRS) -> list[s
         dims_b = {k: len(v) for k, v in b.dimensions.items()}
         if keep is not None:
             dims_b["event"] = keep.size
+        if not events:
+            dims_a.pop("event", None)
+            dims_b.pop("event", None)
         if dims_a != dims_b:
             out.append(f"dimensions {dims_b} != {dims_a}")
-        if set(a.variables) != set(b.variables):
+        names = set(a.variables) if variables is None else set(variables)
+        if variables is None and set(a.variables) != set(b.variables):
             out.append(f"variables differ: {sorted(set(a.variables) ^ set(b.variables))}")
-        for name in sorted(set(a.variables) & set(b.variables)):
+        for name in sorted(names & set(b.variables)):
+            if name.startswith("event_") and not events:
+                continue
             va, vb = _raw(a, name), _raw(b, name)
             if name.startswith("event_") and keep is not None:
                 vb = [vb[i] for i in keep] if isinstance(vb, list) else vb[keep]
@@ -237,6 +254,7 @@ def stop_once(cmd: list[str], out: Path, ref: Path, sig: str, delay: float,
     """Start `cmd`, send `sig` after `delay` s (counted from the run's first -v line if
     `from_running`) and check the files left behind."""
     n_before = _records_in(out)
+    files = RunFiles(out)
     child = Child(cmd)
     t0 = time.monotonic()
     if from_running or sig != "KILL":
@@ -253,7 +271,7 @@ def stop_once(cmd: list[str], out: Path, ref: Path, sig: str, delay: float,
             delivered = False
     rc = child.wait()
     res = Outcome(sig, delivered)
-    part = Path(f"{out}.part")
+    part = files.part
     if rc == -SIGNALS[sig] and sig != "KILL" and child.saw("[run_end]") and \
             child.saw(": completed") and out.exists() and not part.exists():
         rc = 0  # it arrived as the interpreter shut down, after the run had completed
@@ -292,7 +310,7 @@ def stop_once(cmd: list[str], out: Path, ref: Path, sig: str, delay: float,
 
 def _records_in(out: Path) -> int:
     """Records of the run's dataset before a process starts on it (0 if none)."""
-    for path in (Path(f"{out}.part"), out):
+    for path in (RunFiles(out).part, out):
         if path.exists():
             try:
                 with netCDF4.Dataset(path) as ds:
@@ -342,6 +360,7 @@ def trial(workdir: Path, ref: Path, timing: Timing, rng: random.Random, signals:
           chain: int = 2, scene_args=SCENE_ARGS) -> Trial:
     """A fresh run stopped `chain` times (its resumes too), then resumed to the end."""
     out = workdir / "run.nc"
+    files = RunFiles(out)
     for p in workdir.glob("run.nc*"):
         p.unlink()
     outcomes: list[Outcome] = []
@@ -352,17 +371,16 @@ def trial(workdir: Path, ref: Path, timing: Timing, rng: random.Random, signals:
         sig = rng.choice(signals)
         from_running, delay = timing.kill_moment(rng, sig)
         cmd = resume_cmd(out) if started else fresh_cmd(out, scene_args)
-        had_file = out.exists() or Path(f"{out}.part").exists() or Path(f"{out}.ckpt").exists()
+        had_file = files.any_exist()
         res = stop_once(cmd, out, ref, sig, delay, from_running)
         outcomes.append(res)
         problems += res.problems
         if started and had_file and res.delivered:
             resumes_with_file += 1
-        started = started or out.exists() or Path(f"{out}.part").exists() or \
-            Path(f"{out}.ckpt").exists()
+        started = started or files.any_exist()
         if res.phase == "completed before the signal":
             break
-    if not (out.exists() or Path(f"{out}.part").exists() or Path(f"{out}.ckpt").exists()):
+    if not files.any_exist():
         child = run_to_end(fresh_cmd(out, scene_args))  # stopped before anything existed
     else:
         child = run_to_end(resume_cmd(out))
@@ -370,10 +388,28 @@ def trial(workdir: Path, ref: Path, timing: Timing, rng: random.Random, signals:
         problems.append(f"final resume failed ({child.proc.returncode}):\n{child.stderr[-3000:]}")
         return Trial(outcomes, problems)
     problems += compare_runs(ref, out)
-    left = sorted(p.name for p in workdir.glob("run.nc*") if p.name != "run.nc")
-    if left:
-        problems.append(f"files left behind: {left}")
+    problems += leftovers(out)
     return Trial(outcomes, problems, n_restarts(out))
+
+
+def leftovers(out: Path) -> list[str]:
+    """Problems with the files beside a completed run: it keeps its final state (the
+    checkpoint after its last record) and nothing else."""
+    files = RunFiles(out)
+    left = sorted(p.name for p in out.parent.glob(out.name + "*")
+                  if p not in (files.out, files.checkpoint))
+    problems = [f"files left behind: {left}"] if left else []
+    if not files.checkpoint.exists():
+        return problems + [f"the completed run did not keep its final state "
+                           f"{files.checkpoint.name}"]
+    from sim.checkpoint import read_checkpoint
+
+    kept = read_checkpoint(files.checkpoint).n_records
+    with netCDF4.Dataset(out) as ds:
+        n = len(ds.dimensions["time"])
+    if kept != n:
+        problems.append(f"the kept state covers {kept} records, the run has {n}")
+    return problems
 
 
 def main(argv=None) -> int:

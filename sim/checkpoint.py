@@ -1,13 +1,15 @@
 """Checkpoint files: the complete state of a run, beside its dataset, written atomically.
 
-A checkpoint is ``NAME.nc.ckpt``: an uncompressed ``.npz`` holding every array of the
-engine (`sim.engine.Engine.checkpoint_state`) and of the simulation, plus one JSON entry
-``__meta__`` with the scalars (step, the random generator's state, counters), the scene,
-and the number of records and events the dataset held when it was taken. It is written
-as ``NAME.nc.ckpt.tmp``, fsynced and renamed over the old one (DATA.md: a SIGKILL at any
-moment leaves the old or the new checkpoint, never a mixture), right after the dataset
-was synced, so the two always agree: records written after it are dropped and written
-again, bit for bit the same, when the run is resumed (`sim.simulation.Simulation.resume`).
+A checkpoint is ``NAME.nc.ckpt`` (`sim.runfiles`): an uncompressed ``.npz`` holding every
+array of the engine (`sim.engine.Engine.checkpoint_state`) and of the simulation, plus one
+JSON entry ``__meta__`` with the scalars (step, the random generator's state, counters),
+the scene, the software and machine that wrote it, and the number of records and events
+the dataset held when it was taken. It is written as ``NAME.nc.ckpt.tmp``, fsynced and
+renamed over the old one (DATA.md: a SIGKILL at any moment leaves the old or the new
+checkpoint, never a mixture), right after the dataset was synced, so the two always agree:
+records written after it are dropped and written again, bit for bit the same, when the run
+is resumed (`sim.resume`). A completed run keeps its last checkpoint, taken after its last
+record: its final state, from which ``--extend`` continues it bit for bit.
 """
 
 from __future__ import annotations
@@ -21,20 +23,22 @@ from pathlib import Path
 import numpy as np
 
 from datasets.fileio import fsync_dir
-
-CHECKPOINT_SUFFIX = ".ckpt"
+from sim import faults
+from sim.runfiles import tmp_of
 # Intervals (records, or settling intervals) between checkpoints. A checkpoint of the base
 # scene is about 1 MB and takes a few ms; resuming repeats at most this many intervals.
 DEFAULT_CHECKPOINT_EVERY = 10
 FORMAT_NAME = "chute-checkpoint"
 FORMAT_VERSION = 1
 _META = "__meta__"
+# Array name prefixes: the engine's arrays and the simulation's own (sim.simulation).
+ENGINE_PREFIX, SIM_PREFIX = "engine:", "sim:"
 
 # Phases of the protocol a checkpoint can be taken in (sim.simulation).
 PHASE_INIT = "init"        # before the dataset exists: resuming starts again
 PHASE_START = "start"      # after the dataset's static part and run_start (not stored)
 PHASE_SETTLE = "settle"    # after a settle interval
-PHASE_MEASURE = "measure"  # after a record
+PHASE_MEASURE = "measure"  # after a record (the last one: a completed run's final state)
 
 
 class CheckpointError(Exception):
@@ -62,14 +66,23 @@ class Checkpoint:
     def phase(self) -> str:
         return str(self.meta["phase"])
 
+    @property
+    def step(self) -> int:
+        return int(self.meta.get("step", 0))
 
-def checkpoint_path(out: str | os.PathLike) -> Path:
-    """Checkpoint of the run whose final dataset is `out`: ``out + ".ckpt"``."""
-    return Path(os.fspath(out) + CHECKPOINT_SUFFIX)
+    @property
+    def scene_data(self) -> dict:
+        return json.loads(self.meta["scene_json"])
 
+    @property
+    def saved_by(self) -> dict:
+        """The software and machine that wrote it (`sim.provenance.continuation_record`)."""
+        return dict(self.meta.get("provenance", {}))
 
-def _tmp_path(path: Path) -> Path:
-    return Path(os.fspath(path) + ".tmp")
+    def engine_state(self) -> tuple[dict[str, np.ndarray], dict]:
+        """The engine's part, as `sim.engine.Engine.restore_state` takes it."""
+        return ({k[len(ENGINE_PREFIX):]: v for k, v in self.arrays.items()
+                 if k.startswith(ENGINE_PREFIX)}, self.meta["engine"])
 
 
 def write_checkpoint(path: str | os.PathLike, arrays: dict[str, np.ndarray], meta: dict) -> int:
@@ -79,7 +92,7 @@ def write_checkpoint(path: str | os.PathLike, arrays: dict[str, np.ndarray], met
     in place and removes the partial temporary file.
     """
     path = Path(path)
-    tmp = _tmp_path(path)
+    tmp = tmp_of(path)
     meta = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, **meta}
     if _META in arrays:
         raise ValueError(f"array name {_META!r} is reserved")
@@ -89,6 +102,7 @@ def write_checkpoint(path: str | os.PathLike, arrays: dict[str, np.ndarray], met
             fh.flush()
             os.fsync(fh.fileno())
             size = fh.tell()
+        faults.reached("checkpoint-tmp")
         os.replace(tmp, path)
     except BaseException:
         try:
@@ -97,6 +111,7 @@ def write_checkpoint(path: str | os.PathLike, arrays: dict[str, np.ndarray], met
             pass
         raise
     fsync_dir(path.parent)
+    faults.reached("checkpoint-written")
     return size
 
 
@@ -129,57 +144,8 @@ def read_checkpoint(path: str | os.PathLike) -> Checkpoint:
 def remove_checkpoint(path: str | os.PathLike) -> None:
     """Remove a checkpoint and any temporary file of it."""
     path = Path(path)
-    for p in (path, _tmp_path(path)):
+    for p in (path, tmp_of(path)):
         try:
             p.unlink(missing_ok=True)
         except OSError:
             pass
-
-
-# --- reading what a run file says about itself, without risking the caller -----------
-
-
-@dataclass
-class RunFileInfo:
-    path: Path
-    attrs: dict
-    n_records: int
-    n_events: int
-    event_kinds: list[int]
-    records_ok: bool  # time finite and strictly increasing
-
-    @property
-    def status(self) -> str:
-        return str(self.attrs.get("run_status", ""))
-
-    @classmethod
-    def from_probe(cls, path, result: dict) -> RunFileInfo:
-        return cls(Path(path), result["attrs"], int(result["n_records"]),
-                   int(result["n_events"]), list(result["event_kinds"]),
-                   bool(result["records_ok"]))
-
-
-# Kinds of RunFileProblem (sim.runfile_probe).
-UNREADABLE, LOCKED, FOREIGN = "unreadable", "locked", "foreign"
-
-
-class RunFileProblem(Exception):
-    """A run file that cannot serve to resume or rerun; names the file and the reason.
-    ``kind``: "unreadable" (missing, empty, truncated, corrupt: it cannot be opened),
-    "locked" (another process writes it) or "foreign" (not a run file, another schema)."""
-
-    def __init__(self, path: str | os.PathLike, reason: str, kind: str = UNREADABLE):
-        self.path, self.reason, self.kind = os.fspath(path), reason, kind
-        super().__init__(f"{self.path}: {reason}")
-
-
-def run_file_info(path: str | os.PathLike, *, timeout: float = 60) -> RunFileInfo:
-    """Global attributes, record and event counts of a run file, read in a child process
-    (`sim.runfile_probe`): a corrupt file that hangs or crashes the HDF5 library cannot
-    take the caller down. RunFileProblem (with its ``kind``) names the file and why."""
-    from sim.runfile_probe import ProbeError, probe
-
-    try:
-        return RunFileInfo.from_probe(path, probe(path, timeout=timeout))
-    except ProbeError as exc:
-        raise RunFileProblem(exc.path, exc.reason, exc.kind) from None

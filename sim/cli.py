@@ -5,7 +5,9 @@
     sim-run --scene my.toml --set beta_deg=17 --set contact.mu=0.3 --steps 50000 --seed 7
     sim-run --list-presets
     sim-run --resume runs/b20.nc                    # continue a killed or interrupted run
+    sim-run --extend runs/b20.nc --steps 200000     # run a finished run 200000 steps longer
     sim-run --from runs/b20.nc --out again.nc       # rerun a dataset's scene exactly
+    sim-run --initial-state runs/b20.nc@100 --set beta=24 --out b24.nc   # from its state
 
 Every problem of the scene is reported (one line each, naming the key and the allowed
 range) before any work starts; exit status 2 for bad input, 1 for a run that went unstable
@@ -27,8 +29,10 @@ import time
 from pathlib import Path
 
 from sim.checkpoint import DEFAULT_CHECKPOINT_EVERY
-from sim.config import ConfigError, Scene, load_scene_data, merge, parse_assignment, scene_from_dict
+from sim.config import (ConfigError, Problems, Scene, load_scene_data, merge, parse_assignment,
+                        scene_from_dict, scene_toml, validate_scene)
 from sim.presets import list_presets, preset_data
+from sim.runfiles import RunFiles, final_name
 
 DEFAULT_PRESET = "base"
 
@@ -47,52 +51,92 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--from", dest="from_dataset", metavar="DATASET",
                    help="take the scene of an existing dataset (its scene_json) instead of a "
                         "preset; --scene and --set apply on top")
+    p.add_argument("--initial-state", metavar="RUN.nc[@TIME]",
+                   help="start from the state of every grain (and the base) of a run file at "
+                        "its record at TIME (default: its last record), under that run's "
+                        "scene with --scene and --set on top; no settling unless "
+                        "protocol.settle_steps is set")
     p.add_argument("--resume", metavar="OUT",
                    help="continue the killed, interrupted or failed run whose dataset is OUT "
                         "(from its checkpoint OUT.ckpt); takes no scene options")
+    p.add_argument("--extend", metavar="OUT",
+                   help="continue the completed (or stopped) run OUT for --steps more measured "
+                        "steps in the same file, bit for bit as one longer run")
+    p.add_argument("--allow-inexact", action="store_true",
+                   help="with --extend: continue a state saved by other software or on another "
+                        "machine (the result then differs from one longer run; the dataset "
+                        "records it)")
     p.add_argument("--checkpoint-every", type=str, default=None, metavar="N",
                    help="intervals (records) between checkpoints; 0: only at the start and "
                         "after the first record (default %d)" % DEFAULT_CHECKPOINT_EVERY)
     p.add_argument("--force", action="store_true", help="overwrite an existing --out")
-    p.add_argument("--show-scene", action="store_true", help="print the resolved scene as JSON and exit")
+    p.add_argument("--mkdir", action="store_true",
+                   help="create the folder of --out if it does not exist")
+    p.add_argument("--show-scene", nargs="?", const="json", choices=("json", "toml"),
+                   help="print the resolved scene (JSON, or TOML that --scene reads back) and "
+                        "exit")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress output")
     p.add_argument("--verbose", "-v", action="store_true",
                    help="one line per event, record and checkpoint on stderr")
     return p
 
 
-def resolve_scene(args) -> Scene:
-    """Preset (or --from dataset), then scene file, then --set / --steps / --seed;
-    validated as a whole."""
-    if args.from_dataset:
+def resolve_scene(args) -> tuple[Scene, dict]:
+    """Preset (or --from dataset, or --initial-state run), then scene file, then --set /
+    --steps / --seed; validated as a whole, every problem reported at once. Returns the
+    scene and how the run starts: ``{"attrs": ...}`` for --from, ``{"parent": ...}`` for
+    --initial-state."""
+    start: dict = {}
+    parent = None
+    if args.initial_state:
+        given = [flag for name, flag in (("from_dataset", "--from"), ("preset", "--preset"))
+                 if getattr(args, name)]
+        if given:
+            raise ConfigError([f"--initial-state gives the scene (its run's, with --scene and "
+                               f"--set on top); drop {', '.join(given)}"])
+        from sim.initial_state import child_scene_data, read_parent
+
+        parent = read_parent(args.initial_state)
+        data = child_scene_data(parent)
+        start["parent"] = parent
+    elif args.from_dataset:
         if args.preset:
             raise ConfigError(["--from and --preset both give the scene; use one"])
-        data = _scene_data_of_dataset(args.from_dataset)
+        data, start["attrs"] = _scene_data_of_dataset(args.from_dataset)
     else:
         data = preset_data(args.preset or DEFAULT_PRESET)
     if args.scene:
         data = merge(data, load_scene_data(args.scene))
-    problems = []
-    for text in args.overrides:
+    problems = Problems()
+    assignments = list(args.overrides)
+    assignments += [f"protocol.steps={args.steps}"] if args.steps is not None else []
+    assignments += [f"seed={args.seed}"] if args.seed is not None else []
+    for text in assignments:
         try:
             data = merge(data, parse_assignment(text))
         except ConfigError as exc:
             problems += exc.problems
-    if problems:
-        raise ConfigError(problems)
-    if args.steps is not None:
-        data = merge(data, parse_assignment(f"protocol.steps={args.steps}"))
-    if args.seed is not None:
-        data = merge(data, parse_assignment(f"seed={args.seed}"))
-    return scene_from_dict(data)
+            problems.keys.add("--set")
+    if parent is None:
+        return scene_from_dict(data, problems=problems), start
+    from sim.initial_state import (check_grains, exact_reason, grains_of_record,
+                                   locked_changes, start_load)
+
+    scene = scene_from_dict(data, validate=False, problems=problems)
+    for line in locked_changes(parent, scene) + check_grains(parent, scene):
+        problems.add("grains", line)
+    validate_scene(scene, problems, load=start_load(parent))
+    if exact_reason(parent, scene) is not None:
+        grains_of_record(parent, scene)  # ConfigError naming the option that stores them
+    return scene, start
 
 
-def _scene_data_of_dataset(path: str) -> dict:
+def _scene_data_of_dataset(path: str) -> tuple[dict, dict]:
     """The scene data of a dataset for --from (checked in a subprocess first: a corrupt
-    file cannot hang or crash sim-run)."""
+    file cannot hang or crash sim-run), and the attributes naming it as the parent."""
     import json
 
-    from sim.checkpoint import RunFileProblem, run_file_info
+    from sim.runfile_probe import RunFileProblem, run_file_info
 
     try:
         info = run_file_info(path)
@@ -114,7 +158,8 @@ def _scene_data_of_dataset(path: str) -> dict:
     if changed:
         print(f"sim-run: warning: {path} was written by other software ({'; '.join(changed)}); "
               "the rerun may differ from it", file=sys.stderr)
-    return data
+    return data, {"parent_run_id": str(info.attrs.get("run_id", "")),
+                  "parent_path": os.path.abspath(path)}
 
 
 def _parse_checkpoint_every(text: str | None) -> int:
@@ -129,16 +174,27 @@ def _parse_checkpoint_every(text: str | None) -> int:
     return value
 
 
+def _parse_extra_steps(text: str | None) -> int:
+    if text is None:
+        raise ConfigError(["--extend needs --steps N: the measured steps to add"])
+    try:
+        value = int(text)
+    except ValueError:
+        raise ConfigError([f"--steps = {text!r} must be an integer >= 1 (the measured steps "
+                           f"to add)"]) from None
+    if value < 1:
+        raise ConfigError([f"--steps = {value} must be an integer >= 1 (the measured steps to "
+                           f"add)"])
+    return value
+
+
 def _check_space(scene: Scene, out: Path) -> None:
     """Refuse a run whose dataset (estimated) cannot fit on its disk."""
-    import shutil
-
-    from sim.simulation import estimated_output_bytes
+    from sim.diskspace import estimated_output_bytes, free_bytes
 
     parent = out.parent if str(out.parent) else Path(".")
-    try:
-        free = shutil.disk_usage(parent).free
-    except OSError:
+    free = free_bytes(parent)
+    if free is None:
         return
     need = estimated_output_bytes(scene)
     if need > free:
@@ -159,11 +215,11 @@ def default_out(scene: Scene) -> Path:
     return Path("runs") / f"{scene.name}_b{scene.protocol.beta_deg:g}_s{scene.seed}.nc"
 
 
-def _check_output(out: Path, force: bool) -> bool:
-    """Refuse to clobber, and find an unwritable place before any work starts.
+def _check_output(out: Path, force: bool, mkdir: bool) -> bool:
+    """Refuse to clobber, and find a missing or unwritable place before any work starts.
 
     Returns whether the run may overwrite (--force, or the user said yes at the prompt)."""
-    part = Path(str(out) + ".part")
+    part = RunFiles(out).part
     if not force:
         for path in (out, part):
             if path.exists():
@@ -174,10 +230,15 @@ def _check_output(out: Path, force: bool) -> bool:
                         continue
                 raise FileExistsError(f"{path} exists; pass --force to overwrite it, or choose another --out")
     parent = out.parent if str(out.parent) else Path(".")
-    try:
-        parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise PermissionError(f"cannot create the output folder {parent}: {exc.strerror}") from None
+    if not parent.is_dir():
+        if not mkdir:
+            raise FileNotFoundError(f"the output folder {parent} does not exist; create it or "
+                                    f"pass --mkdir")
+        try:
+            parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise PermissionError(f"cannot create the output folder {parent}: "
+                                  f"{exc.strerror}") from None
     if not os.access(parent, os.W_OK):
         raise PermissionError(f"the output folder {parent} is not writable")
     return force
@@ -194,43 +255,65 @@ def _error(message) -> None:
 
 
 class _Progress:
-    """tqdm bar on a terminal; otherwise a plain line every 10% (for batch logs)."""
+    """Settling and measuring counted apart: a tqdm bar each on a terminal; otherwise a
+    plain line every 10 % of each (for batch logs)."""
 
     def __init__(self, quiet: bool):
         self.quiet = quiet
         self.bar = None
-        self.start = time.perf_counter()
-        self.last_report = -1
         self.interactive = sys.stderr.isatty()
-        self.first: tuple[int, float] | None = None  # (step, time) of the first report
+        self.phase: str | None = None
+        self.last_report = -1
+        self.first: tuple[int, float] | None = None  # (done, time) of the phase's first report
 
-    def __call__(self, step: int, total: int) -> None:
+    def __call__(self, phase: str, done: int, total: int) -> None:
         if self.quiet or total <= 0:
             return
+        if phase != self.phase:
+            self.close()
+            self.phase, self.last_report, self.first = phase, -1, None
         if self.first is None:  # a resumed run starts late: rates count from here
-            self.first = (step, time.perf_counter())
+            self.first = (done, time.perf_counter())
+        what = "settling" if phase == "settle" else "measured"
         if self.interactive:
             if self.bar is None:
                 from tqdm import tqdm
 
-                self.bar = tqdm(total=total, unit="step", unit_scale=True, file=sys.stderr,
-                                dynamic_ncols=True, smoothing=0.1)
-            self.bar.update(step - self.bar.n)
+                self.bar = tqdm(total=total, desc=f"sim-run: {what}", unit="step",
+                                unit_scale=True, file=sys.stderr, dynamic_ncols=True,
+                                smoothing=0.1, initial=done)
+            self.bar.update(done - self.bar.n)
             return
-        decile = int(10 * step / total)
+        decile = int(10 * done / total)
         if decile > self.last_report:
             self.last_report = decile
-            first_step, first_time = self.first
+            first_done, first_time = self.first
             elapsed = time.perf_counter() - first_time
-            rate = (step - first_step) / elapsed if elapsed > 0 and step > first_step else math.nan
-            eta = (total - step) / rate if rate > 0 else math.nan
+            rate = (done - first_done) / elapsed if elapsed > 0 and done > first_done else math.nan
+            eta = (total - done) / rate if rate > 0 else math.nan
             speed = f"{rate:.0f} steps/s, ETA {eta:.0f} s" if math.isfinite(rate) else "starting"
-            print(f"sim-run: step {step}/{total} ({100 * step / total:.0f}%), {speed}",
+            print(f"sim-run: {what} step {done}/{total} ({100 * done / total:.0f}%), {speed}",
                   file=sys.stderr, flush=True)
 
     def close(self) -> None:
         if self.bar is not None:
             self.bar.close()
+            self.bar = None
+
+
+def _first_compilation(scene: Scene) -> Path | None:
+    """The kernel cache folder when the kernels this scene runs are not in it yet (they
+    are then compiled, once per version of the kernel sources and machine), else None."""
+    import numba
+
+    import sim.kernels._jit  # noqa: F401 - sets numba.config.CACHE_DIR for this version
+
+    name = ("parallel.advance_parallel" if scene.parallel.threads > 1 else
+            "advance.advance_frictional" if scene.rotating else "advance.advance_frictionless")
+    cache = Path(numba.config.CACHE_DIR)
+    if cache.is_dir() and any(cache.rglob(f"{name}-*.nbi")):
+        return None
+    return cache
 
 
 class _Signals:
@@ -267,7 +350,8 @@ class _Signals:
 
 _SCENE_OPTIONS = {"scene": "--scene", "preset": "--preset", "overrides": "--set",
                   "steps": "--steps", "seed": "--seed", "from_dataset": "--from", "out": "--out",
-                  "force": "--force", "show_scene": "--show-scene"}
+                  "force": "--force", "show_scene": "--show-scene",
+                  "initial_state": "--initial-state", "mkdir": "--mkdir"}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -284,16 +368,24 @@ def _main(argv: list[str] | None) -> int:
         for name, text in list_presets().items():
             print(f"{name:14s} {text}")
         return 0
+    continuing = args.resume or args.extend
     try:
         checkpoint_every = _parse_checkpoint_every(args.checkpoint_every)
-        if args.resume:
-            given = [flag for name, flag in _SCENE_OPTIONS.items() if getattr(args, name)]
+        if args.resume and args.extend:
+            raise ConfigError(["--resume and --extend both name the run to continue; use one"])
+        if args.allow_inexact and not args.extend:
+            raise ConfigError(["--allow-inexact goes with --extend"])
+        if continuing:
+            flag = "--resume" if args.resume else "--extend"
+            given = [f for name, f in _SCENE_OPTIONS.items() if getattr(args, name)
+                     and not (name == "steps" and args.extend)]
             if given:
-                raise ConfigError([f"--resume takes the scene and the output from the run "
+                raise ConfigError([f"{flag} takes the scene and the output from the run "
                                    f"itself; drop {', '.join(given)}"])
-            scene = None
+            extra_steps = _parse_extra_steps(args.steps) if args.extend else 0
+            scene, start_info = None, {}
         else:
-            scene = resolve_scene(args)
+            scene, start_info = resolve_scene(args)
     except ConfigError as exc:
         for line in exc.problems:
             _error(line)
@@ -302,21 +394,24 @@ def _main(argv: list[str] | None) -> int:
         _error(f"cannot resolve the scene: {type(exc).__name__}: {exc}")
         return 2
     if args.show_scene:
-        print(scene.to_json())
+        print(scene_toml(scene) if args.show_scene == "toml" else scene.to_json())
         return 0
 
     # Imported here so that --help, --list-presets and input errors stay instant.
-    from sim.simulation import AlreadyCompleteError, ResumeError, Simulation
+    from sim.resume import AlreadyCompleteError, ResumeError, extend, resume
+    from sim.simulation import FreshStart, Simulation
 
     progress = _Progress(args.quiet)
     log = (lambda msg: print(f"sim-run: {msg}", file=sys.stderr, flush=True)) if args.verbose \
         else None
     command = "sim-run " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
-    if args.resume:
-        out = Path(args.resume.removesuffix(".part"))
+    common = dict(command_line=command, progress=progress, log=log,
+                  checkpoint_every=checkpoint_every)
+    if continuing:
+        out = final_name(continuing)
         try:
-            sim = Simulation.resume(out, command_line=command, progress=progress, log=log,
-                                    checkpoint_every=checkpoint_every)
+            sim = (extend(out, extra_steps, allow_inexact=args.allow_inexact, **common)
+                   if args.extend else resume(out, **common))
         except AlreadyCompleteError as exc:
             print(f"sim-run: {exc}", file=sys.stderr)
             return 0
@@ -327,13 +422,21 @@ def _main(argv: list[str] | None) -> int:
     else:
         out = Path(args.out) if args.out else default_out(scene)
         try:
-            overwrite = _check_output(out, args.force)
+            overwrite = _check_output(out, args.force, args.mkdir or not args.out)
             _check_space(scene, out)
-        except OSError as exc:  # exists, unwritable, too little space
+        except OSError as exc:  # exists, missing folder, unwritable, too little space
             _error(exc)
             return 2
-        sim = Simulation(scene, out, overwrite=overwrite, command_line=command,
-                         progress=progress, log=log, checkpoint_every=checkpoint_every)
+        if "parent" in start_info:
+            from sim.initial_state import StateStart
+
+            begin = StateStart(start_info["parent"])
+        else:
+            begin = FreshStart(start_info.get("attrs"))
+        sim = Simulation(scene, out, overwrite=overwrite, start=begin, **common)
+    if not args.quiet and (cache := _first_compilation(scene)) is not None:
+        print(f"sim-run: compiling the kernels (once for this version and machine, about a "
+              f"minute; cached in {cache})", file=sys.stderr, flush=True)
     start = time.perf_counter()
     with _Signals(sim, args.quiet):  # until main returns: a late signal must not kill it
         return _run(sim, args, scene, out, start)
@@ -341,8 +444,9 @@ def _main(argv: list[str] | None) -> int:
 
 def _run(sim, args, scene, out: Path, start: float) -> int:
     from datasets.writer import OutputLockedError
+    from sim.diskspace import OutputError
     from sim.engine import UnstableRunError
-    from sim.simulation import AlreadyCompleteError, OutputError, ResumeError
+    from sim.resume import AlreadyCompleteError, ResumeError
 
     progress = sim.progress
     try:
@@ -358,6 +462,11 @@ def _run(sim, args, scene, out: Path, start: float) -> int:
     except ResumeError as exc:
         progress.close()
         _error(exc)
+        return 2
+    except ConfigError as exc:  # a state that cannot serve the scene after all
+        progress.close()
+        for line in exc.problems:
+            _error(line)
         return 2
     except (ValueError, FileExistsError) as exc:  # placement impossible, a racing writer
         progress.close()
@@ -386,9 +495,8 @@ def _run(sim, args, scene, out: Path, start: float) -> int:
     progress.close()
     if not args.quiet:
         wall = time.perf_counter() - start
-        steps = scene.protocol.settle_steps + scene.protocol.steps
-        if sim.resumed_from_step is not None:
-            steps -= sim.resumed_from_step
+        first = sim.resumed_from_step if sim.resumed_from_step is not None else sim.settle_from
+        steps = sim.engine.step - first
         n = sim.engine.state.n_mobile
         how = f"resumed at step {sim.resumed_from_step}, " if sim.resumed_from_step is not None else ""
         print(f"sim-run: wrote {path} ({sim.writer.n_records} records, {how}{steps} steps in "
@@ -400,7 +508,7 @@ def _run(sim, args, scene, out: Path, start: float) -> int:
 def _kept(sim, out: Path) -> str:
     """Where the records of a stopped run are, and how many."""
     kept = sim.records_synced
-    part = Path(str(out) + ".part")
+    part = RunFiles(out).part
     where = out if out.exists() and not part.exists() else part if part.exists() else out
     return f"{kept} record{'s were' if kept != 1 else ' was'} kept in {where}"
 
@@ -408,9 +516,9 @@ def _kept(sim, out: Path) -> str:
 def _kept_after_failure(sim, out: Path) -> str:
     """As _kept, after a failed write: HDF5 may have left the dataset unreadable, so look
     (in a child process)."""
-    from sim.checkpoint import RunFileProblem, run_file_info
+    from sim.runfile_probe import RunFileProblem, run_file_info
 
-    part = Path(str(out) + ".part")
+    part = RunFiles(out).part
     where = part if part.exists() else out
     if not where.exists():
         return "no dataset is left"

@@ -31,6 +31,25 @@ class ConfigError(ValueError):
         super().__init__("\n".join(self.problems))
 
 
+class Problems(list):
+    """Problem lines, and the scene keys they are about (`keys`): the checks that combine
+    several keys run only when none of theirs is bad, so every problem of every kind is
+    reported at once without a consequence reported as a cause."""
+
+    def __init__(self, lines=()):
+        super().__init__(lines)
+        self.keys: set[str] = set()
+
+    def add(self, key: str, message: str) -> None:
+        self.append(message)
+        self.keys.add(key)
+
+    def bad(self, *keys: str) -> bool:
+        """Whether any of `keys` (a section name covers its keys) has a problem."""
+        return any(k == p or k.startswith(p + ".") or k.startswith(p + "[")
+                   for k in self.keys for p in keys)
+
+
 @dataclass(frozen=True, kw_only=True)
 class ExplicitGrain:
     x: float
@@ -190,7 +209,7 @@ def _suggest(key: str, allowed, prefix: str = "") -> str:
     return f"; allowed: {', '.join(prefix + a for a in sorted(allowed))}"
 
 
-def _coerce(path: str, value, typ, problems: list[str]):
+def _coerce(path: str, value, typ, problems: Problems):
     """Coerce a TOML/CLI value to the field's type, or record why not."""
     if typ is bool:
         if isinstance(value, bool):
@@ -199,11 +218,11 @@ def _coerce(path: str, value, typ, problems: list[str]):
             return value.lower() in ("true", "1", "yes")
         if isinstance(value, int) and value in (0, 1):
             return bool(value)
-        problems.append(f"{path} = {value!r} must be true or false")
+        problems.add(path, f"{path} = {value!r} must be true or false")
         return None
     if typ is int:
         if isinstance(value, bool):
-            problems.append(f"{path} = {value!r} must be an integer")
+            problems.add(path, f"{path} = {value!r} must be an integer")
             return None
         if isinstance(value, float) and value.is_integer() and math.isfinite(value):
             return int(value)
@@ -216,11 +235,11 @@ def _coerce(path: str, value, typ, problems: list[str]):
                     return int(f)
             except ValueError:
                 pass
-        problems.append(f"{path} = {value!r} must be an integer")
+        problems.add(path, f"{path} = {value!r} must be an integer")
         return None
     if typ is float:
         if isinstance(value, bool):
-            problems.append(f"{path} = {value!r} must be a number")
+            problems.add(path, f"{path} = {value!r} must be a number")
             return None
         try:
             if isinstance(value, (int, float, str)):
@@ -229,14 +248,15 @@ def _coerce(path: str, value, typ, problems: list[str]):
             pass
         except OverflowError:  # an integer beyond the float range (~1.8e308)
             text = str(value)
-            problems.append(f"{path} = {text[:12]}... ({len(text)} digits) is too large for a number")
+            problems.add(path, f"{path} = {text[:12]}... ({len(text)} digits) is too large for "
+                                 f"a number")
             return None
-        problems.append(f"{path} = {value!r} must be a number")
+        problems.add(path, f"{path} = {value!r} must be a number")
         return None
     if typ is str:
         if isinstance(value, str):
             return value
-        problems.append(f"{path} = {value!r} must be a string")
+        problems.add(path, f"{path} = {value!r} must be a string")
         return None
     return value
 
@@ -246,17 +266,17 @@ def _field_type(cls, name):
     return {"int": int, "float": float, "bool": bool, "str": str}.get(hint, hint)
 
 
-def _build_section(sec: str, data, problems: list[str]):
+def _build_section(sec: str, data, problems: Problems):
     cls = _SECTIONS[sec]
     if not isinstance(data, dict):
-        problems.append(f"{sec} must be a table of keys, got {data!r}")
+        problems.add(sec, f"{sec} must be a table of keys, got {data!r}")
         return cls()
     names = {f.name for f in dataclasses.fields(cls)}
     kwargs = {}
     for key, value in data.items():
         path = f"{sec}.{key}"
         if key not in names:
-            problems.append(f'unknown key "{path}"' + _suggest(key, names, f"{sec}."))
+            problems.add(path, f'unknown key "{path}"' + _suggest(key, names, f"{sec}."))
             continue
         if sec == "grains" and key == "explicit":
             kwargs[key] = _build_explicit(value, problems)
@@ -265,11 +285,13 @@ def _build_section(sec: str, data, problems: list[str]):
             if isinstance(value, str):
                 value = [v.strip() for v in value.split(",") if v.strip()]
             if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
-                problems.append(f"{path} = {value!r} must be a list of names from {list(GRAIN_FIELDS)}")
+                problems.add(path, f"{path} = {value!r} must be a list of names from "
+                                   f"{list(GRAIN_FIELDS)}")
                 continue
             bad = [v for v in value if v not in GRAIN_FIELDS]
             if bad:
-                problems.append(f"{path} has unknown field(s) {bad}; allowed: {list(GRAIN_FIELDS)}")
+                problems.add(path, f"{path} has unknown field(s) {bad}; allowed: "
+                                   f"{list(GRAIN_FIELDS)}")
                 continue
             kwargs[key] = tuple(dict.fromkeys(value))
             continue
@@ -279,40 +301,47 @@ def _build_section(sec: str, data, problems: list[str]):
     return cls(**kwargs)
 
 
-def _build_explicit(value, problems: list[str]) -> tuple[ExplicitGrain, ...]:
+def _build_explicit(value, problems: Problems) -> tuple[ExplicitGrain, ...]:
     if not isinstance(value, (list, tuple)):
-        problems.append(f"grains.explicit must be a list of grain tables, got {value!r}")
+        problems.add("grains.explicit", f"grains.explicit must be a list of grain tables, got "
+                                        f"{value!r}")
         return ()
     grains = []
     for k, g in enumerate(value):
         path = f"grains.explicit[{k}]"
         if not isinstance(g, dict):
-            problems.append(f"{path} must be a table with keys {sorted(_EXPLICIT_KEYS)}")
+            problems.add(path, f"{path} must be a table with keys {sorted(_EXPLICIT_KEYS)}")
             continue
         kw = {}
         for key, v in g.items():
             if key not in _EXPLICIT_KEYS:
-                problems.append(f'unknown key "{path}.{key}"' + _suggest(key, _EXPLICIT_KEYS, f"{path}."))
+                problems.add(f"{path}.{key}", f'unknown key "{path}.{key}"'
+                             + _suggest(key, _EXPLICIT_KEYS, f"{path}."))
                 continue
             c = _coerce(f"{path}.{key}", v, float, problems)
             if c is not None:
                 kw[key] = c
         if "x" not in kw or "y" not in kw:
-            problems.append(f"{path} needs x and y")
+            problems.add(path, f"{path} needs x and y")
             continue
         grains.append(ExplicitGrain(**kw))
     return tuple(grains)
 
 
-def scene_from_dict(data: dict, *, validate: bool = True) -> Scene:
-    """Build (and by default validate) a scene from nested plain data, as read from TOML."""
-    problems: list[str] = []
+def scene_from_dict(data: dict, *, validate: bool = True, problems: Problems | None = None,
+                    load=None) -> Scene:
+    """Build (and by default validate) a scene from nested plain data, as read from TOML.
+
+    Every problem is reported in one ConfigError: keys that cannot be read keep their
+    defaults while the rest is validated. `problems` adds earlier ones (e.g. from
+    ``--set``); `load` is passed to `validate_scene`."""
+    problems = problems if problems is not None else Problems()
     if not isinstance(data, dict):
         raise ConfigError([f"a scene must be a table of sections, got {type(data).__name__}"])
     kwargs: dict[str, Any] = {}
     for key, value in data.items():
         if key not in _TOP_KEYS:
-            problems.append(f'unknown key "{key}"' + _suggest(key, _TOP_KEYS))
+            problems.add(key, f'unknown key "{key}"' + _suggest(key, _TOP_KEYS))
         elif key == "seed":
             v = _coerce("seed", value, int, problems)
             if v is not None:
@@ -323,11 +352,11 @@ def scene_from_dict(data: dict, *, validate: bool = True) -> Scene:
                 kwargs["name"] = v
         else:
             kwargs[key] = _build_section(key, value, problems)
-    if problems:
-        raise ConfigError(problems)
     scene = Scene(**kwargs)
     if validate:
-        validate_scene(scene)
+        validate_scene(scene, problems, load=load)
+    elif problems:
+        raise ConfigError(problems)
     return scene
 
 
@@ -347,6 +376,22 @@ ALIASES = {"beta": "protocol.beta_deg", "D": "grains.d_large", "dt": "protocol.d
            "g": "protocol.g", "steps": "protocol.steps", "threads": "parallel.threads"}
 
 
+def _unknown_bare_key(key: str) -> str:
+    """The message for a bare key no section has: the closest key, alias or section.key,
+    with what it stands for."""
+    bare = {f.name: f"{s}.{f.name}" for s, c in _SECTIONS.items() for f in dataclasses.fields(c)}
+    paths = {v: v for v in bare.values()}
+    names = {**bare, **ALIASES, **paths, **{k: k for k in _TOP_KEYS - set(_SECTIONS)}}
+    close = difflib.get_close_matches(key, list(names), n=1, cutoff=0.6)
+    if close:
+        what = names[close[0]]
+        meaning = f" ({what})" if what != close[0] else ""
+        return f'unknown key "{key}"; did you mean "{close[0]}"{meaning}?'
+    return (f'unknown key "{key}": give section.key (e.g. protocol.beta_deg; sim-run '
+            f'--show-scene lists them), a key that only one section has, or an alias '
+            f'({", ".join(ALIASES)})')
+
+
 def parse_assignment(text: str) -> dict:
     """``"protocol.beta_deg=17"`` (or ``beta_deg=17``, or an alias ``beta=17``) -> nested dict."""
     if "=" not in text:
@@ -358,9 +403,11 @@ def parse_assignment(text: str) -> dict:
         owners = [s for s, cls in _SECTIONS.items() if key in {f.name for f in dataclasses.fields(cls)}]
         if len(owners) == 1:
             parts = [owners[0], key]
+        elif owners:
+            raise ConfigError([f'key "{key}" is in several sections '
+                               f'({", ".join(f"{o}.{key}" for o in owners)}): give one'])
         else:
-            allowed = sorted({f"{s}.{f.name}" for s, c in _SECTIONS.items() for f in dataclasses.fields(c)})
-            raise ConfigError([f'unknown key "{key}"' + _suggest(key, allowed)])
+            raise ConfigError([_unknown_bare_key(key)])
     value: Any = raw
     try:  # TOML literal syntax for numbers, booleans, strings, lists
         value = tomllib.loads(f"v = {raw}")["v"]
@@ -372,6 +419,16 @@ def parse_assignment(text: str) -> dict:
         cur = cur.setdefault(p, {})
     cur[parts[-1]] = value
     return nested
+
+
+def scene_toml(scene: Scene) -> str:
+    """The scene as a TOML file that `load_scene_data` (sim-run --scene) reads back as the
+    same scene."""
+    import tomli_w
+
+    data = json.loads(scene.to_json())
+    head = {k: data.pop(k) for k in ("name", "seed")}
+    return tomli_w.dumps({**head, **data})
 
 
 def load_toml(path: str | Path, what: str = "scene file") -> dict:
@@ -396,9 +453,9 @@ def load_scene_data(path: str | Path) -> dict:
 # validation
 # ---------------------------------------------------------------------------------------
 
-def _range(problems, path, value, lo=None, hi=None, *, lo_open=False, hi_open=False):
+def _range(problems: Problems, path, value, lo=None, hi=None, *, lo_open=False, hi_open=False):
     if isinstance(value, float) and not math.isfinite(value):
-        problems.append(f"{path} = {value} must be finite")
+        problems.add(path, f"{path} = {value} must be finite")
         return
     bad = (lo is not None and (value < lo or (lo_open and value == lo))) or \
           (hi is not None and (value > hi or (hi_open and value == hi)))
@@ -407,51 +464,30 @@ def _range(problems, path, value, lo=None, hi=None, *, lo_open=False, hi_open=Fa
         right = ")" if hi_open or hi is None else "]"
         lo_s = "-inf" if lo is None else f"{lo:g}"
         hi_s = "inf" if hi is None else f"{hi:g}"
-        problems.append(f"{path} = {value!r} is out of range {left}{lo_s}, {hi_s}{right}")
+        problems.add(path, f"{path} = {value!r} is out of range {left}{lo_s}, {hi_s}{right}")
 
 
-def stability_dt_limit(scene: Scene) -> tuple[float, str]:
-    """Largest dt the explicit integrator is expected to handle, and what sets it.
+def stability_dt_limit(scene: Scene, load=None) -> tuple[float, str]:
+    """Largest dt the scene is expected to run at, and what sets it (`sim.stability`:
+    damping, the speeds of the start, and the contact stiffness at the overlaps the load
+    produces). `load` (`sim.stability.Load`) replaces the fall from the placement."""
+    from sim.stability import dt_limit
 
-    Estimates for the lightest pair of the scene (two of the smallest grains; a lone grain
-    against a fixed base disk has reduced mass m): the LJ contact oscillation, stiffness
-    k = 72 / r_c**2 at contact, needs dt * sqrt(k / m_red) < 0.5 (a quarter of the leapfrog
-    limit: the LJ wall stiffens under compression); a damping rate c = gamma / m_red (times
-    3 for the transverse force, which also spins both disks) needs dt * c below the limit of
-    the damping-velocity variant: 2 for "half_step", 1 for "predicted" (its extrapolated
-    velocity halves the stable range; scripts/stress_stability.py measures the real limits,
-    which several simultaneous contacts lower further, so this is a necessary condition).
-    """
-    g = scene.grains
-    diam = [g.d_small_min if g.polydisperse else g.d_small]
-    n = g.n_small + g.n_large
-    if g.n_large and not g.explicit:
-        diam.append(g.d_large)
-    if g.explicit:
-        diam = [e.diameter for e in g.explicit]
-        n = len(g.explicit)
-    d_min = min(diam)
-    m_min = d_min ** 2
-    inv_m_red = (2.0 if n >= 2 or not scene.chute.base else 1.0) / m_min
-    partner = d_min if n >= 2 or not scene.chute.base else scene.chute.base_diameter
-    k = 72.0 / ((d_min + partner) / 2) ** 2
-    limits = [(0.5 / math.sqrt(k * inv_m_red), f"the contact stiffness of the smallest grain (d = {d_min:g})")]
-    damp = 2.0 if scene.protocol.damping_velocity == "half_step" else 1.0
-    variant = f'protocol.damping_velocity = "{scene.protocol.damping_velocity}"'
-    if scene.contact.gamma_n > 0:
-        limits.append((damp / (scene.contact.gamma_n * inv_m_red),
-                       f"contact.gamma_n = {scene.contact.gamma_n:g} on the smallest grains "
-                       f"(d = {d_min:g}) with {variant}"))
-    if scene.rotating:
-        limits.append((damp / (3.0 * scene.contact.gamma_s * inv_m_red),
-                       f"contact.gamma_s = {scene.contact.gamma_s:g} on the smallest grains "
-                       f"(d = {d_min:g}) with {variant}"))
-    return min(limits)
+    dt_max, why, _ = dt_limit(scene, load)
+    return dt_max, why
 
 
-def validate_scene(scene: Scene) -> None:
-    """Raise ConfigError listing every problem of the scene, or return None."""
-    p: list[str] = []
+# Keys the checks that combine several keys read (a problem with any of them skips the
+# check: its verdict would rest on a value that is not the one asked for).
+_DT_KEYS = ("grains", "chute", "contact.gamma_n", "contact.gamma_s", "contact.rotation",
+            "protocol.dt", "protocol.g", "protocol.gravity", "protocol.damping_velocity")
+_CELL_KEYS = ("grains", "chute.length", "chute.base", "chute.base_diameter", "neighbor.skin")
+
+
+def validate_scene(scene: Scene, problems: Problems | None = None, *, load=None) -> None:
+    """Raise ConfigError listing every problem of the scene (and those in `problems`,
+    found while building it), or return None. `load`: see `stability_dt_limit`."""
+    p = problems if problems is not None else Problems()
     g, c, ch, pr, o, nb = scene.grains, scene.contact, scene.chute, scene.protocol, scene.output, scene.neighbor
     _range(p, "seed", scene.seed, 0, 2**63 - 1)
     _range(p, "grains.n_small", g.n_small, 0, 10_000_000)
@@ -461,12 +497,15 @@ def validate_scene(scene: Scene) -> None:
     _range(p, "grains.d_small_min", g.d_small_min, 0.05, g.d_small if math.isfinite(g.d_small) else None)
     _range(p, "grains.fill_fraction", g.fill_fraction, 0.01, 0.6)
     if pr.damping_velocity not in DAMPING_VELOCITIES:
-        p.append(f'protocol.damping_velocity = "{pr.damping_velocity}" must be one of '
-                 f'{", ".join(DAMPING_VELOCITIES)}')
+        p.add("protocol.damping_velocity",
+              f'protocol.damping_velocity = "{pr.damping_velocity}" must be one of '
+              f'{", ".join(DAMPING_VELOCITIES)}')
     if g.large_placement not in ("random", "base"):
-        p.append(f'grains.large_placement = "{g.large_placement}" must be "random" or "base"')
+        p.add("grains.large_placement",
+              f'grains.large_placement = "{g.large_placement}" must be "random" or "base"')
     if not g.explicit and g.n_small + g.n_large == 0:
-        p.append("grains: the scene has no grains (n_small + n_large = 0 and no explicit grains)")
+        p.add("grains", "grains: the scene has no grains (n_small + n_large = 0 and no "
+                        "explicit grains)")
     _range(p, "contact.mu", c.mu, 0.0, 100.0)
     _range(p, "contact.gamma_n", c.gamma_n, 0.0, 1e6)
     _range(p, "contact.gamma_s", c.gamma_s, 0.0, 1e6)
@@ -485,39 +524,50 @@ def validate_scene(scene: Scene) -> None:
     _range(p, "neighbor.skin", nb.skin, 0.01, 5.0)
     _range(p, "neighbor.sort_interval", nb.sort_interval, 0, 10**12)
     if nb.rebuild_criterion not in REBUILD_CRITERIA:
-        p.append(f'neighbor.rebuild_criterion = "{nb.rebuild_criterion}" must be one of '
-                 f'{", ".join(REBUILD_CRITERIA)}')
+        p.add("neighbor.rebuild_criterion",
+              f'neighbor.rebuild_criterion = "{nb.rebuild_criterion}" must be one of '
+              f'{", ".join(REBUILD_CRITERIA)}')
     _range(p, "parallel.threads", scene.parallel.threads, 1, 256)
-    if p:  # the derived checks below need sane numbers
-        raise ConfigError(p)
-
-    d_max = max([g.d_small, g.d_large if g.n_large else 0.0] + [e.diameter for e in g.explicit]
-                + ([ch.base_diameter] if ch.base else []))  # the base disks are in the cells too
-    if d_max + nb.skin > ch.length / 3:
-        p.append(f"chute.length = {ch.length:g} must be at least 3 x (largest diameter + neighbor.skin) "
-                 f"= {3 * (d_max + nb.skin):g} for the periodic neighbour cells")
-    if ch.base and ch.base_pitch < ch.base_diameter:
-        p.append(f"chute.base_spacing = {ch.base_spacing:g} makes the base disks overlap")
     for k, e in enumerate(g.explicit):
         _range(p, f"grains.explicit[{k}].diameter", e.diameter, 0.05, 100.0)
-        _range(p, f"grains.explicit[{k}].x", e.x, 0.0, ch.length, hi_open=True)
-        lo_y = 0.0 if ch.base else None
-        _range(p, f"grains.explicit[{k}].y", e.y, lo_y, ch.height if ch.top_wall else None)
+        if not p.bad("chute.length"):
+            _range(p, f"grains.explicit[{k}].x", e.x, 0.0, ch.length, hi_open=True)
+        if not p.bad("chute.height"):
+            lo_y = 0.0 if ch.base else None
+            _range(p, f"grains.explicit[{k}].y", e.y, lo_y, ch.height if ch.top_wall else None)
         for key in ("vx", "vy", "omega"):
             v = getattr(e, key)
             if not math.isfinite(v):
-                p.append(f"grains.explicit[{k}].{key} = {v} must be finite")
-    if p:
-        raise ConfigError(p)
-    _check_explicit_overlaps(scene, p)
-    dt_max, why = stability_dt_limit(scene)
-    if pr.dt > dt_max:
-        p.append(f"protocol.dt = {pr.dt:g} is too large: it must be at most {dt_max:.3g}, set by {why}")
+                p.add(f"grains.explicit[{k}].{key}",
+                      f"grains.explicit[{k}].{key} = {v} must be finite")
+
+    # checks that combine keys: each only when the keys it reads are sound
+    if not p.bad(*_CELL_KEYS):
+        d_max = max([g.d_small, g.d_large if g.n_large else 0.0] + [e.diameter for e in g.explicit]
+                    + ([ch.base_diameter] if ch.base else []))  # the base disks are in the cells too
+        if d_max + nb.skin > ch.length / 3:
+            p.add("chute.length",
+                  f"chute.length = {ch.length:g} must be at least 3 x (largest diameter + "
+                  f"neighbor.skin) = {3 * (d_max + nb.skin):g} for the periodic neighbour cells")
+    if not p.bad("chute") and ch.base and ch.base_pitch < ch.base_diameter:
+        p.add("chute.base_spacing",
+              f"chute.base_spacing = {ch.base_spacing:g} makes the base disks overlap")
+    if not p.bad("grains", "chute"):
+        _check_explicit_overlaps(scene, p)
+    if not p.bad(*_DT_KEYS):
+        from sim.stability import dt_limit
+
+        dt_max, why, infeasible = dt_limit(scene, load)
+        if infeasible:
+            p.add("protocol.g", infeasible)
+        elif pr.dt > dt_max:
+            p.add("protocol.dt", f"protocol.dt = {pr.dt:g} is too large: it must be at most "
+                                 f"{dt_max:.3g}, set by {why}")
     if p:
         raise ConfigError(p)
 
 
-def _check_explicit_overlaps(scene: Scene, p: list[str]) -> None:
+def _check_explicit_overlaps(scene: Scene, p: Problems) -> None:
     """Explicit grains may touch but not overlap each other or the base by more than 2%."""
     g, ch = scene.grains, scene.chute
     if not g.explicit:
@@ -535,8 +585,9 @@ def _check_explicit_overlaps(scene: Scene, p: list[str]) -> None:
         contact = 0.5 * (d[i] + d[i + 1:])
         bad = np.nonzero(r < 0.98 * contact)[0]
         for j in bad[:3]:
-            p.append(f"grains.explicit[{i}] and grains.explicit[{i + 1 + j}] overlap: distance "
-                     f"{r[j]:.4g} < contact distance {contact[j]:.4g}")
+            p.add(f"grains.explicit[{i}]",
+                  f"grains.explicit[{i}] and grains.explicit[{i + 1 + j}] overlap: distance "
+                  f"{r[j]:.4g} < contact distance {contact[j]:.4g}")
     if ch.base:
         for i in range(len(x)):
             k = np.arange(ch.n_base)
@@ -546,5 +597,6 @@ def _check_explicit_overlaps(scene: Scene, p: list[str]) -> None:
             r = np.hypot(dx, y[i]).min()
             contact = 0.5 * (d[i] + ch.base_diameter)
             if r < 0.98 * contact:
-                p.append(f"grains.explicit[{i}] overlaps the base: distance {r:.4g} to the nearest "
-                         f"base disk < contact distance {contact:.4g}; raise y")
+                p.add(f"grains.explicit[{i}]",
+                      f"grains.explicit[{i}] overlaps the base: distance {r:.4g} to the nearest "
+                      f"base disk < contact distance {contact:.4g}; raise y")

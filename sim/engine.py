@@ -12,7 +12,7 @@ import math
 import numba
 import numpy as np
 
-from sim.build import base_positions, initial_grains
+from sim.build import InitialGrains, base_positions, initial_grains
 from sim.config import Scene, stability_dt_limit
 from sim.kernels import status as st
 from sim.kernels.advance import advance_frictional, advance_frictionless
@@ -49,14 +49,19 @@ class UnstableRunError(RuntimeError):
 
 
 class Engine:
-    """Advance one scene. Attributes: ``state``, ``step`` (since the start), ``scene``."""
+    """Advance one scene. Attributes: ``state``, ``step`` (since the start), ``scene``.
 
-    def __init__(self, scene: Scene, *, rng: np.random.Generator | None = None):
+    ``grains`` (positions, velocities, spins, diameters and species of every grain, e.g.
+    a record of another run) replaces the scene's own placement; they are taken with the
+    overlaps they have (only the engine's bound on deep overlaps applies)."""
+
+    def __init__(self, scene: Scene, *, rng: np.random.Generator | None = None,
+                 grains: InitialGrains | None = None):
         self.scene = scene
         self.rng = rng if rng is not None else np.random.default_rng(scene.seed)
         self.rotating = scene.rotating
         ch = scene.chute
-        grains = initial_grains(scene, self.rng)
+        grains = grains if grains is not None else initial_grains(scene, self.rng)
         self.base_x = base_positions(scene)
         self.state: State = allocate_state(grains, self.base_x, ch.base_diameter, ch.length,
                                            self.rotating)

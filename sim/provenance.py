@@ -9,6 +9,7 @@ installation, for ``sim-run --from``.
 from __future__ import annotations
 
 import functools
+import hashlib
 import platform
 import subprocess
 import sys
@@ -65,6 +66,41 @@ def provenance_attributes() -> dict[str, str]:
 # Attributes whose difference can change the numbers of a rerun (the platform can too, but
 # is reported only: the same scene on another CPU usually matches).
 _RESULT_RELEVANT = ("software_version", "software_commit", "numpy_version", "numba_version")
+
+
+@functools.cache
+def machine() -> dict[str, str]:
+    """What the compiled kernels depend on besides the software: the CPU that Numba
+    compiles for (its name and instruction-set features: FMA contraction and vector width
+    follow them, and with them the last bits of every force) and the platform."""
+    import llvmlite.binding as ll
+
+    features = numba.config.CPU_FEATURES or ll.get_host_cpu_features().flatten()
+    return {"cpu": numba.config.CPU_NAME or ll.get_host_cpu_name(),
+            "cpu_features": hashlib.sha256(features.encode()).hexdigest()[:16],
+            "platform": provenance_attributes()["platform"]}
+
+
+def continuation_record() -> dict:
+    """Software and machine of this process, as a checkpoint stores them: what a
+    continuation must match to be bit-identical (`continuation_differences`)."""
+    return {"software_version": __version__, **provenance_attributes(), "machine": machine()}
+
+
+def continuation_differences(saved: dict) -> list[str]:
+    """Why a state saved with `continuation_record` `saved` may not continue bit for bit
+    here: the software (`differences`) or the machine differs; one phrase each."""
+    out = differences(saved)
+    then = saved.get("machine")
+    if not isinstance(then, dict):
+        out.append("the machine it was saved on is not recorded")
+        return out
+    now = machine()
+    for key, label in (("cpu", "CPU"), ("cpu_features", "CPU features"),
+                       ("platform", "platform")):
+        if str(then.get(key)) != str(now[key]):
+            out.append(f"{label} {then.get(key)} then, {now[key]} now")
+    return out
 
 
 def differences(attrs: dict) -> list[str]:

@@ -16,7 +16,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from sim.sweep import MODES, SweepError, default_workers, file_state, load_sweep, run_sweeps
+from sim.sweep import MODES, PILE, SweepError, default_workers, file_states, load_sweep, run_sweeps
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -41,6 +41,9 @@ def build_parser() -> argparse.ArgumentParser:
                    metavar="KEY=VALUE", help="override a scene value in every run, after the "
                    "spec (e.g. --set protocol.steps=5000)")
     p.add_argument("--seeds", type=int, help="seeds 1..N per point, replacing the spec's")
+    p.add_argument("--no-settle-once", dest="settle_once", action="store_const", const=False,
+                   default=None, help="every run settles its own pile (the specs' "
+                   "settle_once = true shares one pile a seed between the slopes)")
     p.add_argument("--list", action="store_true", help="list the runs and their state; run "
                    "nothing")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress display")
@@ -73,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     for spec in args.specs:
         try:
             sweeps.append(load_sweep(spec, args.out, mode=args.mode, extra_set=extra,
-                                     seeds=args.seeds))
+                                     seeds=args.seeds, settle_once=args.settle_once))
         except SweepError as exc:
             problems += [f"{spec}: {p}" for p in exc.problems]
     names = [s.name for s in sweeps]
@@ -86,10 +89,14 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.list:
         for sw in sweeps:
-            print(f"# {sw.name}: {sw.description} ({len(sw.runs)} runs, {sw.out_dir})")
-            for run in sw.runs:
-                state, detail = file_state(run.path, run.run_id)
-                print(f"{run.label:40s} {state:11s} {run.run_id} {detail}")
+            items = [*sw.piles, *sw.runs]
+            states = file_states([(r.path, r.key) for r in items])
+            piles = f", {len(sw.piles)} settled piles" if sw.piles else ""
+            print(f"# {sw.name}: {sw.description} ({len(sw.runs)} runs{piles}, {sw.out_dir})")
+            for run in items:
+                state, detail = states[run.path]
+                label = f"{run.label} (pile)" if run.role == PILE else run.label
+                print(f"{label:40s} {state:11s} {run.key} {detail}")
         return 0
     try:
         report = run_sweeps(sweeps, scheduler=args.scheduler, n_workers=args.workers,
@@ -103,8 +110,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"sim-sweep: error: {exc}", file=sys.stderr)
         return 2
     c = report.count
-    print(f"sim-sweep: {c('completed')} run, {c('skipped')} already complete, {c('linked')} "
-          f"reused, {len(report.failed)} failed, in {report.wall_s:.1f} s"
+    piles = c("completed", role=PILE)
+    print(f"sim-sweep: {c('completed') - piles} run, {c('skipped')} already complete, "
+          f"{c('linked')} reused, {len(report.failed)} failed"
+          + (f", {piles} settled piles made" if piles else "") + f", in {report.wall_s:.1f} s"
           + (f" on {report.n_workers} worker threads" if report.n_workers else ""),
           file=sys.stderr)
     for o in report.failed:

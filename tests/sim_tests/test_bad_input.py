@@ -348,8 +348,8 @@ def test_sim_run_resume_with_a_checkpoint_of_a_foreign_file(good_run, tmp_path):
     scene = scene_from_dict(small_scene_data(protocol={"settle_steps": 200, "steps": 300}))
     out = tmp_path / "run.nc"
 
-    def stop(step, total):
-        if step >= 300:
+    def stop(phase, done, total):
+        if phase == "measure" and done >= 100:
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):

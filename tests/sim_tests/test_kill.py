@@ -1,145 +1,168 @@
-"""Crash safety, tested by killing: sim-run is stopped by SIGKILL, SIGINT or SIGTERM at
-random moments; after each signal the files left behind are readable and lost at most the
-interval in progress, and ``--resume`` gives the dataset of an uninterrupted run, bit for
-bit (scripts/kill_stress.py does the work; ``-m slow`` runs the long loop, and
-``KILL_SEED=n`` repeats a sequence of moments).
+"""Crash safety, tested by stopping sim-run at named moments: SIGKILL, SIGINT or SIGTERM
+delivered by the process itself at a fault-injection point (`sim.faults`), so that every
+test stops the run at the same place every time. After each stop the files left behind are
+readable and hold the run's records, and ``--resume`` gives the dataset of an uninterrupted
+run, bit for bit. Random moments: ``scripts/kill_stress.py`` (``-m slow`` runs it here).
 """
 
 from __future__ import annotations
 
 import os
 import random
+import signal
+import subprocess
 import sys
 from pathlib import Path
 
+import netCDF4
 import pytest
+import xarray as xr
 from kill_stress_module import load_kill_stress
+
+from sim.checkpoint import read_checkpoint
+from sim.faults import ENV
+from sim.runfiles import RunFiles
 
 pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
 
 ROOT = Path(__file__).resolve().parents[2]
 
-
 ks = load_kill_stress()
+# ks.SCENE_ARGS: 1000 settling + 4000 measured steps, a record every 100 steps
+FRESH = [*ks.SCENE_ARGS, "--checkpoint-every", str(ks.CHECKPOINT_EVERY), "-q"]
 
 
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
-    return ks.reference(tmp_path_factory.mktemp("kill_reference"))
+    ref, _ = ks.reference(tmp_path_factory.mktemp("kill_reference"))
+    return ref
 
 
-def _seed() -> int:
-    return int(os.environ.get("KILL_SEED", random.randrange(2**31)))
+def _sim_run(args: list[str], fault: str | None = None) -> subprocess.CompletedProcess:
+    env = ks.sim_env()
+    env.pop(ENV, None)
+    if fault:
+        env[ENV] = fault
+    return subprocess.run(ks.sim_run(*args), env=env, cwd=ROOT, capture_output=True,
+                          text=True, timeout=300)
 
 
-def _kill_until(tmp_path, reference, signals, *, want: dict[str, int], chain: int,
-                max_trials: int):
-    """Trials until `want` signals of each kind were delivered to a live sim-run."""
-    ref, timing = reference
-    seed = _seed()
-    rng = random.Random(seed)
-    delivered: dict[str, int] = {}
-    report = []
-    for n in range(1, max_trials + 1):
-        t = ks.trial(tmp_path, ref, timing, rng, signals, chain=chain)
-        for o in t.outcomes:
-            if o.delivered:
-                delivered[o.signal] = delivered.get(o.signal, 0) + 1
-            report.append(f"trial {n}: SIG{o.signal} "
-                          f"{'delivered' if o.delivered else 'missed'}: {o.phase}")
-        assert t.problems == [], f"seed {seed}, trial {n}:\n" + "\n".join(report + t.problems)
-        if all(delivered.get(s, 0) >= k for s, k in want.items()):
-            return delivered, report
-    pytest.fail(f"seed {seed}: only {delivered} signals landed in {max_trials} trials, "
-                f"wanted {want}:\n" + "\n".join(report))
+def _check_left(ref: Path, out: Path) -> int:
+    """The dataset a stopped run leaves is readable and holds the reference's records."""
+    files = RunFiles(out)
+    assert not (files.out.exists() and files.part.exists())
+    path = files.dataset()
+    if path is None:
+        return 0
+    with xr.open_dataset(path, engine="netcdf4", decode_times=False) as ds:
+        n = ds.sizes["time"]
+    assert ks.check_prefix(ref, path, n) == []
+    return n
 
 
-def test_sigkill_at_random_moments_then_resume_is_identical(tmp_path, reference):
-    _kill_until(tmp_path, reference, ["KILL"], want={"KILL": 3}, chain=2, max_trials=8)
+def _finish(ref: Path, out: Path) -> None:
+    res = _sim_run(["--resume", str(out), "-q"])
+    assert res.returncode == 0, res.stderr
+    assert ks.compare_runs(ref, out) == []
+    assert ks.leftovers(out) == []
+
+
+# Each moment: the faults of a fresh run, then of each resume after it (all SIGKILL).
+KILLS = {
+    "while settling": ["step@600:KILL"],
+    "at the end of settling": ["step@1000:KILL"],
+    "mid-run": ["step@3000:KILL"],
+    "in the last interval": ["step@5000:KILL"],
+    "while a checkpoint is written": ["checkpoint-tmp@3:KILL"],
+    "between append and sync": ["record-appended@17:KILL"],
+    "with the header of the dataset just created": ["dataset-created@1:KILL"],
+    "after the final rename": ["closed@1:KILL"],
+    # a resume killed with its dataset cut back and in place, then again mid-run
+    "inside a resume": ["step@2500:KILL", "resume-copied@1:KILL", "step@4000:KILL"],
+    "twice in a row": ["step@2000:KILL", "step@2600:KILL"],
+}
+
+
+@pytest.mark.parametrize("moment", sorted(KILLS))
+def test_sigkill_at_a_named_moment_then_resume_is_identical(tmp_path, reference, moment):
+    out = tmp_path / "run.nc"
+    for k, fault in enumerate(KILLS[moment]):
+        args = ["--out", str(out), *FRESH] if k == 0 else ["--resume", str(out), "-q"]
+        res = _sim_run(args, fault)
+        assert res.returncode == -signal.SIGKILL, f"{moment}, stop {k}: {res.returncode}\n{res.stderr}"
+        _check_left(reference, out)
+    _finish(reference, out)
+
+
+def test_sigkill_before_anything_exists_then_run_again(tmp_path, reference):
+    """Killed while the first checkpoint (before the dataset) is written: only its
+    temporary file exists, --resume says so, and running the scene again gives the same
+    dataset and replaces the temporary file."""
+    out = tmp_path / "run.nc"
+    res = _sim_run(["--out", str(out), *FRESH], "checkpoint-tmp@1:KILL")
+    assert res.returncode == -signal.SIGKILL, res.stderr
+    assert not RunFiles(out).any_exist()
+    res = _sim_run(["--resume", str(out), "-q"])
+    assert res.returncode == 2 and "nothing to resume" in res.stderr
+    assert _sim_run(["--out", str(out), *FRESH]).returncode == 0
+    assert ks.compare_runs(reference, out) == []
+    assert ks.leftovers(out) == []
+
+
+def test_sigkill_while_the_dataset_is_defined(tmp_path, reference):
+    """Inside the dataset writer (no fault point of the simulator there): killed while
+    HDF5 defines the header, before its first sync. Nothing unreadable is left."""
+    out = tmp_path / "run.nc"
+    hooked = ("import os, signal, sys\nimport datasets.writer as w\n"
+              "w._define = lambda *a, **k: os.kill(os.getpid(), signal.SIGKILL)\n"
+              "from sim.cli import main\nsys.exit(main(sys.argv[1:]))\n")
+    res = subprocess.run([sys.executable, "-c", hooked, "--out", str(out), *FRESH],
+                         env=ks.sim_env(), cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert res.returncode == -signal.SIGKILL, res.stderr
+    assert not RunFiles(out).part.exists()
+    _finish(reference, out)
 
 
 @pytest.mark.parametrize("sig", ["INT", "TERM"])
 def test_sigint_and_sigterm_stop_cleanly_and_resume_identically(tmp_path, reference, sig):
-    _kill_until(tmp_path, reference, [sig], want={sig: 1}, chain=1, max_trials=6)
+    """The signal arrives while the run is at step 2300 (a boundary): the run writes that
+    record, a checkpoint, closes as interrupted (exit 130) and loses nothing."""
+    out = tmp_path / "run.nc"
+    res = _sim_run(["--out", str(out), *FRESH], f"step@2300:{sig}")
+    assert res.returncode == 130, res.stderr
+    assert "Traceback" not in res.stderr
+    assert f"continue with: sim-run --resume {out}" in res.stderr
+    with netCDF4.Dataset(out) as ds:
+        assert ds.run_status == "interrupted"
+        n = len(ds.dimensions["time"])
+        assert int(ds["step"][-1]) == 2300
+    assert n == _check_left(reference, out) == (2300 - 1000) // 100 + 1
+    assert read_checkpoint(RunFiles(out).checkpoint).n_records == n  # nothing to redo
+    _finish(reference, out)
+
+
+def test_a_second_signal_stops_at_once(tmp_path, reference):
+    """SIGINT at step 2300 asks for a stop at the end of the interval; a second one, as
+    the record is synced, stops there without the checkpoint: the resume goes back to the
+    previous checkpoint and writes the same records again."""
+    out = tmp_path / "run.nc"
+    res = _sim_run(["--out", str(out), *FRESH], "step@2300:INT,record-synced@14:INT")
+    assert res.returncode == 130, res.stderr
+    with netCDF4.Dataset(out) as ds:
+        assert ds.run_status == "interrupted"
+        assert len(ds.dimensions["time"]) == 14
+    assert read_checkpoint(RunFiles(out).checkpoint).n_records < 14
+    _finish(reference, out)
 
 
 @pytest.mark.slow
-def test_many_kills_all_resume_identically(tmp_path, reference):
-    """At least 20 SIGKILLs (and SIGINTs, SIGTERMs) at random moments, fresh runs and
-    resumes alike; every trial ends bit for bit identical to the uninterrupted run."""
-    delivered, report = _kill_until(
-        tmp_path, reference, ["KILL", "KILL", "KILL", "INT", "TERM"],
-        want={"KILL": 24, "INT": 3, "TERM": 3}, chain=2, max_trials=80)
-    print("\n".join(report))
-    print(f"delivered: {delivered}")
-
-
-# --- a SIGKILL at each delicate moment, deterministically -----------------------------------
-
-# Runs sim-run with one function wrapped so that its n-th call SIGKILLs the process first.
-HOOKED = """
-import importlib, os, signal, sys
-target, nth, args = sys.argv[1], int(sys.argv[2]), sys.argv[3:]
-module, attr = target.split(":")
-owner = importlib.import_module(module)
-*path, name = attr.split(".")
-for p in path:
-    owner = getattr(owner, p)
-original, calls = getattr(owner, name), [0]
-def hooked(*a, **k):
-    calls[0] += 1
-    if calls[0] == nth:
-        os.kill(os.getpid(), signal.SIGKILL)
-    return original(*a, **k)
-setattr(owner, name, hooked)
-from sim.cli import main
-sys.exit(main(args))
-"""
-
-
-def _hooked_run(target: str, nth: int, args: list[str]):
-    import subprocess
-
-    return subprocess.run([sys.executable, "-c", HOOKED, target, str(nth), *args],
-                          env=ks.sim_env(), cwd=ROOT, capture_output=True, text=True,
-                          timeout=300)
-
-
-MOMENTS = {
-    # while the dataset's header is being defined (before its first sync)
-    "defining the dataset": [("datasets.writer:_define", 1)],
-    # before a checkpoint's data are written (its .tmp exists, the old one stays)
-    "writing a checkpoint": [("numpy:savez", 4)],
-    # a record appended, not yet synced
-    "between append and sync": [("datasets.writer:RunWriter.sync", 17)],
-    # completed and renamed, the checkpoint not yet removed
-    "after the final rename": [("sim.simulation:remove_checkpoint", 1)],
-    # resuming: the dataset cut back and in place, no restart event yet; then killed again
-    # in the middle of the resumed run
-    "inside a resume": [("datasets.writer:RunWriter.sync", 23),
-                        ("datasets.writer:RunWriter.set_attributes", 1),
-                        ("datasets.writer:RunWriter.sync", 9)],
-}
-
-
-@pytest.mark.parametrize("moment", sorted(MOMENTS))
-def test_sigkill_at_a_delicate_moment(tmp_path, reference, moment):
-    ref, _ = reference
-    out = tmp_path / "run.nc"
-    fresh = ["--out", str(out), *ks.SCENE_ARGS, "--checkpoint-every", str(ks.CHECKPOINT_EVERY),
-             "-q"]
-    for k, (target, nth) in enumerate(MOMENTS[moment]):
-        res = _hooked_run(target, nth, fresh if k == 0 else ["--resume", str(out), "-q"])
-        assert res.returncode == -9, f"{moment}, step {k}: {res.returncode}\n{res.stderr}"
-        part = Path(f"{out}.part")
-        assert not (out.exists() and part.exists()) or moment == "inside a resume"
-        if part.exists():  # whatever is left is readable, and holds the run's records
-            import xarray as xr
-
-            with xr.open_dataset(part, engine="netcdf4", decode_times=False) as ds:
-                n = ds.sizes["time"]
-            assert ks.check_prefix(ref, part, n) == []
-    res = _hooked_run("sim.cli:main", 0, ["--resume", str(out), "-q"])  # no kill: to the end
-    assert res.returncode == 0, res.stderr
-    assert ks.compare_runs(ref, out) == []
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.nc"]
+def test_many_kills_at_random_moments_all_resume_identically(tmp_path):
+    """scripts/kill_stress.py: at least 24 SIGKILLs (and SIGINTs, SIGTERMs) at random
+    moments, fresh runs and resumes alike (``KILL_SEED=n`` repeats a sequence)."""
+    seed = int(os.environ.get("KILL_SEED", random.randrange(2**31)))
+    res = subprocess.run([sys.executable, str(ROOT / "scripts" / "kill_stress.py"), "--kills",
+                          "30", "--signals", "KILL,KILL,KILL,INT,TERM", "--seed", str(seed),
+                          "--keep", str(tmp_path)], env=ks.sim_env(), cwd=ROOT,
+                         capture_output=True, text=True, timeout=3600)
+    print(res.stdout[-5000:])
+    assert res.returncode == 0, f"seed {seed}:\n{res.stdout[-5000:]}\n{res.stderr[-2000:]}"

@@ -21,17 +21,23 @@ from kill_stress_module import load_kill_stress
 from sim_scenes import small_scene_data
 
 from datasets.writer import OutputLock, OutputLockedError
-from sim.checkpoint import checkpoint_path, read_checkpoint, write_checkpoint
+from sim.checkpoint import read_checkpoint, write_checkpoint
 from sim.cli import main
 from sim.config import scene_from_dict
 from sim.engine import Engine
 from sim.presets import list_presets, preset_data
-from sim.simulation import AlreadyCompleteError, ResumeError, Simulation
+from sim.resume import AlreadyCompleteError, ResumeError
+from sim.runfiles import RunFiles
+from sim.simulation import Simulation
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
 ks = load_kill_stress()
+
+
+def checkpoint_path(out) -> Path:
+    return RunFiles(out).checkpoint
 
 
 def _scene(**sections):
@@ -51,12 +57,13 @@ def _stop_at(step: int, *, direct: bool = False):
     KeyboardInterrupt itself, as a plain Ctrl-C in Python would)."""
     holder = {}
 
-    def progress(now, total):
-        if now >= step and not holder.get("done"):
+    def progress(phase, done, total):
+        sim = holder["sim"]
+        if sim.engine.step >= step and not holder.get("done"):
             holder["done"] = True
             if direct:
                 raise KeyboardInterrupt("test")
-            holder["sim"].request_stop(signal.SIGINT)
+            sim.request_stop(signal.SIGINT)
 
     return holder, progress
 
@@ -132,7 +139,9 @@ def test_resumed_run_is_identical_to_an_uninterrupted_one(tmp_path, stop_step, s
     restart = messages[kinds.index(5)]
     assert restart.startswith("resumed from the checkpoint at step")
     assert "was interrupted" in restart
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["ref.nc", "run.nc"]
+    # a completed run keeps its final state, nothing else
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ref.nc", "ref.nc.ckpt", "run.nc",
+                                                          "run.nc.ckpt"]
 
 
 def test_a_plain_keyboard_interrupt_resumes_from_the_last_checkpoint(tmp_path):
@@ -424,7 +433,13 @@ def test_from_reruns_a_dataset_exactly(tmp_path, capsys):
     assert main(["--out", str(first), *SMALL]) == 0
     again = tmp_path / "again.nc"
     assert main(["--from", str(first), "--out", str(again), "--quiet"]) == 0
-    assert ks.compare_runs(first, again) == []
+    parent = {"parent_run_id", "parent_path"}
+    assert ks.compare_runs(first, again, ignored_attrs=ks.IGNORED_ATTRS | parent) == []
+    with netCDF4.Dataset(first) as a, netCDF4.Dataset(again) as b:
+        # a rerun from scratch names its parent, but is not a realisation of its state
+        assert b.parent_run_id == a.run_id != b.run_id
+        assert b.parent_path == str(first) and "parent_time" not in b.ncattrs()
+        assert b.scene_key == a.scene_key
     changed = tmp_path / "changed.nc"
     assert main(["--from", str(first), "--set", "beta=17", "--out", str(changed), "--quiet"]) == 0
     with netCDF4.Dataset(changed) as ds:
@@ -442,7 +457,7 @@ def test_an_unstable_run_is_not_resumed(tmp_path, capsys):
     from sim.engine import UnstableRunError
 
     scene = scene_from_dict(small_scene_data(protocol={"g": 5000.0, "settle_steps": 0,
-                                                       "steps": 3000}))
+                                                       "steps": 3000}), validate=False)
     out = tmp_path / "bad.nc"
     with pytest.raises(UnstableRunError):
         Simulation(scene, out).run()

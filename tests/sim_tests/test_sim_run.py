@@ -106,9 +106,10 @@ def test_grain_fields_are_opt_in(tmp_path):
 
 
 def test_unstable_run_stops_with_a_clear_message_and_keeps_its_records(tmp_path):
-    # far too strong gravity for the contact stiffness: grains pass the limit per step
+    # far too strong gravity for the contact stiffness: grains pass the limit per step (the
+    # time-step check refuses the scene; validate=False lets the engine meet it)
     scene = scene_from_dict(small_scene_data(protocol={"g": 5000.0, "settle_steps": 0,
-                                                       "steps": 3000}))
+                                                       "steps": 3000}), validate=False)
     sim = Simulation(scene, tmp_path / "bad.nc")
     with pytest.raises(UnstableRunError) as err:
         sim.run()

@@ -152,9 +152,9 @@ def test_moderate_initial_overlaps_are_resolved():
 FAILS = [
     pytest.param({"protocol": {"dt": 2e-2}}, st.TOO_FAST, "dt <=", id="dt-far-too-large"),
     pytest.param({"protocol": {"dt": 5e-3}}, st.TOO_FAST, "dt <=", id="dt-above-estimate"),
-    # the estimate is a necessary condition: several contacts at once lower the real limit
-    pytest.param({"protocol": {"dt": 3e-3}}, st.TOO_FAST, "reduce protocol.dt",
-                 id="dt-below-estimate-still-unstable"),
+    # above the calibrated estimate (2.67e-3 here), below the damping-only one (3.33e-3)
+    pytest.param({"protocol": {"dt": 3e-3}}, st.TOO_FAST, "dt <=",
+                 id="dt-between-the-damping-and-the-calibrated-estimate"),
     pytest.param({"contact": {"gamma_n": 1e4, "gamma_s": 1e4}}, st.TOO_FAST, "dt <=",
                  id="stiff-damping-1e4"),
     pytest.param({"protocol": {"g": 1000.0}}, st.TOO_FAST, "protocol.g", id="gravity-g1000"),

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import socket
 import subprocess
 import sys
@@ -80,7 +79,7 @@ def test_spec_expands_grid_variants_and_seeds(tmp_path):
     assert run.scene["contact"]["rotation"] is False
     assert run.scene["protocol"]["beta_deg"] == 24.0 and run.scene["seed"] == 2
     assert run.path == os.fspath(tmp_path / "tiny" / "norot_beta24_s2.nc")
-    assert len({r.run_id for r in sw.runs}) == len(sw.runs)
+    assert len({r.key for r in sw.runs}) == len(sw.runs)
 
 
 def test_quick_mode_merges_the_quick_table(tmp_path):
@@ -123,12 +122,15 @@ def test_resume_skips_finished_runs_and_isolates_failures(tmp_path):
                                                 "set": {"chute": {"height": 2.0}}}])
     sw = load_sweep(spec, tmp_path)
     report = run_sweeps([sw], n_workers=2, progress=False, out_root=tmp_path)
-    by = {o.run.label: o for o in report.outcomes}
+    by = {o.run.label: o for o in report.outcomes if o.run.role == "run"}
     assert len(by) == 8
+    piles = {o.run.label: o.status for o in report.outcomes if o.run.role == "pile"}
+    assert piles == {"pile_ok_s1": "completed", "pile_ok_s2": "completed",
+                     "pile_bad_s1": "failed", "pile_bad_s2": "failed"}
     for label, o in by.items():
         if label.startswith("ok"):
             assert o.status == "completed", (label, o.reason)
-            assert file_state(o.run.path, o.run.run_id)[0] == "complete"
+            assert file_state(o.run.path, o.run.key)[0] == "complete"
         else:
             assert o.status == "failed"
             assert "chute.height" in o.reason and "ValueError" in o.reason
@@ -138,7 +140,7 @@ def test_resume_skips_finished_runs_and_isolates_failures(tmp_path):
 
     again = run_sweeps([load_sweep(spec, tmp_path)], n_workers=2, progress=False,
                        out_root=tmp_path)
-    by = {o.run.label: o.status for o in again.outcomes}
+    by = {o.run.label: o.status for o in again.outcomes if o.run.role == "run"}
     assert all(by[k] == "skipped" for k in by if k.startswith("ok"))
     assert all(by[k] == "failed" for k in by if k.startswith("bad"))  # retried, fails again
     assert stamps == {p: os.stat(p).st_mtime_ns for p in (tmp_path / "tiny").glob("ok_*.nc")}
@@ -163,7 +165,7 @@ def test_stale_file_of_another_scene_is_moved_aside(tmp_path):
                                    set={**TINY, "protocol": {"settle_steps": 300,
                                                              "steps": 400}}), tmp_path)
     path = changed.runs[0].path
-    assert file_state(path, changed.runs[0].run_id)[0] == "stale"
+    assert file_state(path, changed.runs[0].key)[0] == "stale"
     todo, done = plan([changed], reuse=False)
     assert [r.label for r in todo] == ["beta20_s1"] and not done
     assert Path(path + ".stale").exists() and not Path(path).exists()
@@ -178,51 +180,41 @@ def _env():
 
 
 def test_cli_interrupt_then_restart_finishes_without_redoing(tmp_path):
-    spec = tiny_spec(name="intr", seeds=6, grid={"beta": [22.0]})
-    spec["set"] = {**TINY, "protocol": {"settle_steps": 300, "steps": 4000}}
+    """Deterministic (sim.faults): the long runs hold at step 1000 until they are asked to
+    stop, and the client interrupts itself (SIGINT) once the second run has finished, so
+    that some runs are complete and the others in progress or not started, every time."""
+    spec = tiny_spec(name="intr", seeds=3, grid={"beta": [22.0]}, settle_once=False,
+                     variants=[{"name": "short", "set": {"protocol": {"steps": 200}}},
+                               {"name": "long", "set": {"protocol": {"steps": 4000}}}])
     path = write_toml(tmp_path / "intr.toml", spec)
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "sim.sweep_cli", str(path), "--out", str(out),
            "--workers", "2"]
-    proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True)
+    res = subprocess.run(cmd, env={**_env(), "CHUTE_FAULT": "step@1000:HOLD,sweep-outcome@2:INT"},
+                         capture_output=True, text=True, timeout=180)
+    assert res.returncode == 130, res.stderr
+    assert "interrupted" in res.stderr
     sweep = load_sweep(path, out)
-    deadline = time.monotonic() + 60
-    done_before: dict[str, int] = {}
-    try:
-        while time.monotonic() < deadline and proc.poll() is None:
-            done_before = {r.path: os.stat(r.path).st_ino for r in sweep.runs
-                           if file_state(r.path, r.run_id)[0] == "complete"}
-            if done_before:
-                break
-            time.sleep(0.05)
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-        output, _ = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert done_before, output
-    interrupted = proc.returncode == 130
-    assert proc.returncode in (0, 130), output
-    states = {r.label: file_state(r.path, r.run_id)[0] for r in sweep.runs}
-    if interrupted:
-        assert "interrupted" in output
-        assert set(states.values()) - {"complete", "interrupted", "missing", "partial"} == set()
-    complete_after = {r.path for r in sweep.runs if states[r.label] == "complete"}
-    assert set(done_before) <= complete_after
-    mtimes = {p: os.stat(p).st_mtime_ns for p in complete_after}
+    states = {r.label: file_state(r.path, r.key)[0] for r in sweep.runs}
+    short = {k: v for k, v in states.items() if k.startswith("short")}
+    long = {k: v for k, v in states.items() if k.startswith("long")}
+    assert sum(v == "complete" for v in short.values()) >= 2, states
+    assert "complete" not in long.values(), states  # they held until the stop
+    assert set(long.values()) <= {"interrupted", "missing"}, states
+    assert "interrupted" in long.values(), states
+    done_before = {r.path: (os.stat(r.path).st_ino, os.stat(r.path).st_mtime_ns)
+                   for r in sweep.runs if states[r.label] == "complete"}
 
-    again = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=120)
+    again = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=180)
     assert again.returncode == 0, again.stderr
-    assert f"{len(complete_after)} already complete" in again.stderr
+    assert f"{len(done_before)} already complete" in again.stderr
     for r in sweep.runs:
-        assert file_state(r.path, r.run_id)[0] == "complete"
-    for p, ino in done_before.items():  # not redone: same file, untouched
-        assert os.stat(p).st_ino == ino
-    for p in complete_after:
-        assert os.stat(p).st_mtime_ns == mtimes[p]
+        assert file_state(r.path, r.key)[0] == "complete"
+    for p, (ino, mtime) in done_before.items():  # not redone: same file, untouched
+        assert (os.stat(p).st_ino, os.stat(p).st_mtime_ns) == (ino, mtime)
+    status = json.loads((out / "intr" / "sweep_status.json").read_text())
+    resumed = [r for r in status["runs"] if r["label"].startswith("long")]
+    assert all(r["status"] == "completed" for r in resumed)
 
 
 def test_cli_bad_spec_exit_2(tmp_path):
@@ -304,3 +296,74 @@ def test_sweep_on_a_separately_started_scheduler(tmp_path):
             _stop(proc)
         for f in logs:
             f.close()
+
+
+# --- what a finished run is reused for ---------------------------------------------------------
+
+def test_the_reuse_key_covers_physics_seed_length_and_output_not_names_or_threads():
+    from sim.config import merge, scene_from_dict
+    from sim.sweep import reuse_key
+
+    base = merge(tiny_spec()["set"], {"seed": 1})
+    key = reuse_key(scene_from_dict(base))
+    same = [{"name": "renamed"}, {"parallel": {"threads": 2}},
+            {"neighbor": {"skin": 0.4, "sort_interval": 0}}]
+    for change in same:
+        assert reuse_key(scene_from_dict(merge(base, change))) == key, change
+    other = [{"seed": 2}, {"protocol": {"steps": 700}}, {"protocol": {"beta_deg": 21.0}},
+             {"contact": {"mu": 0.4}}, {"output": {"interval": 50}},
+             {"output": {"layer_width": 2.0}}, {"output": {"profile_stride": 2}},
+             {"output": {"grain_fields": ["x", "y"]}}]
+    for change in other:
+        assert reuse_key(scene_from_dict(merge(base, change))) != key, change
+
+
+def test_identical_scenes_named_differently_are_shared(tmp_path):
+    a = load_sweep(tiny_spec(name="a", seeds=1, grid={"beta": [20.0]}), tmp_path)
+    report = run_sweeps([a], n_workers=1, progress=False, out_root=tmp_path)
+    assert report.ok
+    b = load_sweep(tiny_spec(name="b", seeds=1, grid={"beta": [20.0]},
+                             set={**TINY, "name": "another_name"}), tmp_path)
+    assert b.runs[0].scene["name"] == "another_name"
+    todo, done = plan([b], tmp_path)
+    assert todo == [] and [o.status for o in done] == ["linked"]
+    assert os.path.samefile(a.runs[0].path, b.runs[0].path)
+    # the saved final state comes along: --extend works on the linked file too
+    assert os.path.samefile(a.runs[0].path + ".ckpt", b.runs[0].path + ".ckpt")
+
+
+# A reader that hangs on files named *hangs*, crashes on *crashes*, else reads them.
+FLAKY_READER = """
+import json, os, signal, sys, time
+from sim.runfile_probe import _headers
+for p in json.loads(sys.stdin.read()):
+    if os.path.basename(p) == "hangs.nc":
+        time.sleep(600)
+    if os.path.basename(p) == "crashes.nc":
+        os.kill(os.getpid(), signal.SIGSEGV)
+    _headers([p])
+"""
+
+
+def test_a_file_that_hangs_or_crashes_the_reader_cannot_stop_the_client(tmp_path, monkeypatch):
+    """The client reads every file under --out in a child process: one that hangs the
+    reader is reported unreadable after the timeout, one that crashes it at once, and the
+    reader starts again for the files after it."""
+    import sim.runfile_probe as probe
+    from sim.sweep.state import completed_index
+
+    sw = load_sweep(tiny_spec(seeds=1, grid={"beta": [20.0]}), tmp_path)
+    assert execute_run(sw.runs[0])["status"] == "completed"
+    junk = tmp_path / "a_junk"  # sorted before the run's folder: read first
+    junk.mkdir()
+    for name in ("crashes.nc", "hangs.nc", "text.nc"):
+        (junk / name).write_text("whatever")
+    monkeypatch.setattr(probe, "HEADERS_CHILD", ("-c", FLAKY_READER))
+    monkeypatch.setattr(probe, "HEADER_TIMEOUT_S", 3.0)
+    start = time.monotonic()
+    assert completed_index(tmp_path) == {sw.runs[0].key: sw.runs[0].path}
+    assert time.monotonic() - start < 60
+    found = probe.headers(sorted(str(p) for p in junk.iterdir()))
+    assert "crashed the reader" in found[str(junk / "crashes.nc")]["error"]
+    assert "timed out after 3 s" in found[str(junk / "hangs.nc")]["error"]
+    assert found[str(junk / "text.nc")]["error"].startswith("not a netCDF file")
