@@ -123,7 +123,7 @@ def resolve_scene(args) -> tuple[Scene, dict]:
                                    locked_changes, start_load)
 
     scene = scene_from_dict(data, validate=False, problems=problems)
-    for line in locked_changes(parent, scene) + check_grains(parent, scene):
+    for line in locked_changes(parent, scene) or check_grains(parent, scene):
         problems.add("grains", line)
     validate_scene(scene, problems, load=start_load(parent))
     if exact_reason(parent, scene) is not None:

@@ -164,11 +164,13 @@ class ResumeStart(Start):
         except _StartOver as exc:
             _start_over_unreadable(sim, exc)
             return
-        if info.status == schema.RUN_STATUS_COMPLETED and not self.extend_by:
+        # a .part is unfinished whatever it says (an extension killed as it began)
+        finished = info.status == schema.RUN_STATUS_COMPLETED and source == files.out
+        if finished and not self.extend_by:
             raise AlreadyCompleteError(f"{info.path} is complete (run_status = completed); "
                                        f"nothing to resume (to run it longer: sim-run --extend "
                                        f"{files.out} --steps N)")
-        _refuse_finished(info, extending=bool(self.extend_by))
+        _refuse_finished(info, extending=bool(self.extend_by) or source == files.part)
         with sim._writing(f"the resumed dataset {files.part}"):
             if source == files.out:
                 files.out.unlink()  # superseded by the .part: it holds all of it
@@ -181,6 +183,7 @@ class ResumeStart(Start):
                              **scene_parameter_attributes(sim.scene),
                              **({"inexact_continuation": "; ".join(self.inexact)}
                                 if self.inexact else {}))
+            w.sync()  # on disk at once: the .part says "running" and the run's scene
         sim.engine = Engine(sim.scene)
         try:
             sim.restore(ckpt)
@@ -190,7 +193,7 @@ class ResumeStart(Start):
         sim.records_synced = sim.checkpoint_records = ckpt.n_records
         sim.resumed_from_step = sim.checkpoint_step = sim.engine.step
         faults.reached("resume-copied")
-        if info.status != schema.RUN_STATUS_COMPLETED:
+        if not finished:
             sim._event("restart", _restart_message(sim, ckpt, info, earlier))
         if self.extend_by:
             self._extended(sim, ckpt)

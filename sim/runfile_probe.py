@@ -352,9 +352,11 @@ def _record(path: Path, when: str, npz: Path) -> dict:
                 k = int(np.argmin(np.abs(times - t)))
                 dt = float(header.attrs.get("dt", 0.0))
                 if abs(times[k] - t) > max(0.5 * dt, 1e-9 * max(1.0, abs(t))):
-                    near = ", ".join(f"{v:.6g}" for v in times[max(k - 1, 0):k + 2])
-                    return {"error": f"has no record at t = {t:g} (records from "
-                                     f"{times[0]:.6g} to {times[-1]:.6g}; nearest: {near})",
+                    i = int(np.searchsorted(times, t))
+                    near = " and ".join(f"{v:.6g}" for v in times[max(i - 1, 0):i + 1])
+                    return {"error": f"has no record at t = {t:g} (its {times.size} records "
+                                     f"run from t = {times[0]:.6g} to {times[-1]:.6g}; the "
+                                     f"nearest {'are' if ' and ' in near else 'is'} at {near})",
                             "kind": "no_record"}
             arrays = {name: np.asarray(f[name][()]) for name in ("diameter", "species", "base_x")
                       if name in f}

@@ -19,7 +19,7 @@ import math
 import numpy as np
 import pytest
 
-from sim.config import merge, scene_from_dict, stability_dt_limit
+from sim.config import ConfigError, merge, scene_from_dict, stability_dt_limit
 from sim.engine import MAX_OVERLAP, Engine, UnstableRunError
 from sim.kernels import status as st
 from sim.simulation import Simulation
@@ -245,3 +245,91 @@ def test_records_before_a_failure_stay_readable(tmp_path):
         assert np.all(np.isfinite(y)) and y.min() >= 0.0
     finally:
         ds.close()
+
+
+# ------------------------------------------------------------------------------------------
+# the time-step check against the stability map (scripts/stress_stability.py): the same
+# 204-grain chute, 2 time units of settling and 2 of flow at beta = 20
+# ------------------------------------------------------------------------------------------
+
+def test_the_check_uses_the_engines_own_bounds():
+    from sim import engine, stability
+
+    assert stability.MAX_OVERLAP == engine.MAX_OVERLAP
+    assert stability.MAX_STEP == engine.MAX_STEP_FRACTION / 2
+
+
+def _limit(sections) -> tuple[float, str | None]:
+    from sim.stability import dt_limit
+
+    dt_max, _, infeasible = dt_limit(scene_from_dict(stress_data(**sections), validate=False))
+    return dt_max, infeasible
+
+
+# (scene, a dt the map found failing: the check must refuse it)
+MAP_FAILURES = [
+    pytest.param({"contact": {"gamma_n": 0.0, "gamma_s": 0.0}}, 2.74e-3, id="gamma0"),
+    pytest.param({"contact": {"gamma_n": 10.0, "gamma_s": 10.0}}, 5.32e-3, id="gamma10"),
+    pytest.param({}, 3.42e-3, id="gamma100-g10"),
+    pytest.param({"contact": {"gamma_n": 300.0, "gamma_s": 300.0}}, 1.13e-3, id="gamma300"),
+    pytest.param({"contact": {"gamma_n": 1e3, "gamma_s": 1e3}}, 3.76e-4, id="gamma1000"),
+    pytest.param({"contact": {"gamma_n": 3e3, "gamma_s": 3e3}}, 2.42e-4, id="gamma3000"),
+    pytest.param({"protocol": {"g": 30.0}}, 3.42e-3, id="g30"),
+    pytest.param({"protocol": {"g": 100.0}}, 1.76e-3, id="g100"),
+    pytest.param({"protocol": {"g": 300.0}}, 9.09e-4, id="g300"),
+    pytest.param({"protocol": {"g": 500.0}}, 7.29e-4, id="g500"),
+    pytest.param({"protocol": {"damping_velocity": "predicted"}}, 1.76e-3, id="predicted"),
+    pytest.param({"grains": {"d_small_min": 0.5}}, 1.41e-3, id="polydisperse-0.5"),
+]
+
+
+@pytest.mark.parametrize("sections, failing", MAP_FAILURES)
+def test_the_check_refuses_what_failed_on_the_map(sections, failing):
+    dt_max, infeasible = _limit(sections)
+    assert infeasible or dt_max < failing
+
+
+@pytest.mark.parametrize("sections", [
+    pytest.param({"protocol": {"g": 1000.0}}, id="g1000"),
+    pytest.param({"contact": {"gamma_n": 0.0, "gamma_s": 0.0}, "protocol": {"g": 100.0}},
+                 id="gamma0-g100"),
+])
+def test_a_load_no_dt_can_take_is_refused_whatever_the_dt(sections):
+    """The map: deep overlaps even at dt = 1e-4 (the impact of the fall)."""
+    _, infeasible = _limit(sections)
+    assert infeasible and infeasible.startswith("protocol.g = ")
+    with pytest.raises(ConfigError, match="beyond the 0.475 a run can take at any protocol.dt"):
+        scene_from_dict(merge(stress_data(**sections), {"protocol": {"dt": 1e-5}}))
+
+
+# The check's own limit runs: every scene on the map, at 0.95 of the limit the check gives
+# it, stays physical through the fall, the settling and the flow.
+@pytest.mark.parametrize("sections", [
+    pytest.param({"contact": {"gamma_n": 0.0, "gamma_s": 0.0}}, id="gamma0"),
+    pytest.param({}, id="default"),
+    pytest.param({"contact": {"gamma_n": 1e3, "gamma_s": 1e3}}, id="gamma1000"),
+    pytest.param({"protocol": {"g": 100.0}}, id="g100"),
+    pytest.param({"protocol": {"g": 500.0}}, id="g500"),
+    pytest.param({"protocol": {"damping_velocity": "predicted", "g": 100.0}},
+                 id="predicted-g100"),
+])
+def test_the_largest_dt_the_check_accepts_runs(sections):
+    dt_max, infeasible = _limit(sections)
+    assert not infeasible
+    dt = 0.95 * dt_max
+    data = stress_data(**sections)
+    data = merge(data, {"protocol": {"dt": dt}})
+    scene_from_dict(data)  # accepted
+    every = math.ceil(2.0 / dt / 20)  # 20 checks a phase; the tilt falls on one
+    eng = run_checked(data, 20 * every, 20 * every, every=every)
+    assert eng.tilt_step == 20 * every
+
+
+def test_the_default_scenes_keep_their_time_steps():
+    """The base case at its dt = 1e-3 and the measured cheaper 1.5e-3 and 2e-3 (README)."""
+    from sim.presets import list_presets, preset_data
+
+    for name in list_presets():
+        scene_from_dict(preset_data(name))
+    for dt in (1e-3, 1.5e-3, 2e-3):
+        scene_from_dict(merge(preset_data("base"), {"protocol": {"dt": dt}}))

@@ -367,3 +367,16 @@ def test_a_file_that_hangs_or_crashes_the_reader_cannot_stop_the_client(tmp_path
     assert "crashed the reader" in found[str(junk / "crashes.nc")]["error"]
     assert "timed out after 3 s" in found[str(junk / "hangs.nc")]["error"]
     assert found[str(junk / "text.nc")]["error"].startswith("not a netCDF file")
+
+
+def test_the_local_cluster_listens_on_localhost_only():
+    from urllib.parse import urlparse
+
+    from sim.sweep import dask_client
+
+    with dask_client(n_workers=1) as client:
+        assert urlparse(client.dashboard_link).hostname == "127.0.0.1"
+        assert urlparse(client.scheduler_info()["address"]).hostname == "127.0.0.1"
+        http = client.cluster.scheduler.http_server
+        bound = [sock.getsockname()[0] for sock in http._sockets.values()]
+        assert bound and set(bound) == {"127.0.0.1"}
