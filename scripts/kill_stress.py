@@ -72,6 +72,18 @@ def sim_run(*args: str) -> list[str]:
     return [sys.executable, "-m", "sim.cli", *args]
 
 
+def run_with_fault(args: list[str], fault: str | None = None,
+                   timeout: float = 300) -> subprocess.CompletedProcess:
+    """sim-run with `args` to the end, stopped at a named moment if `fault` is given
+    (``CHUTE_FAULT``, `sim.faults`)."""
+    env = sim_env()
+    env.pop("CHUTE_FAULT", None)
+    if fault:
+        env["CHUTE_FAULT"] = fault
+    return subprocess.run(sim_run(*args), env=env, cwd=ROOT, capture_output=True, text=True,
+                          timeout=timeout)
+
+
 def fresh_cmd(out: Path, scene_args=SCENE_ARGS, every: int = CHECKPOINT_EVERY) -> list[str]:
     return sim_run("--out", str(out), *scene_args, "--checkpoint-every", str(every), "-q", "-v")
 
@@ -217,6 +229,18 @@ def compare_runs(ref: Path, got: Path, *, ignored_attrs=IGNORED_ATTRS,
             if not np.array_equal(np.asarray(attrs_a[k]), np.asarray(attrs_b[k])):
                 out.append(f"attribute {k}: {attrs_b[k]!r} != {attrs_a[k]!r}")
     return out
+
+
+def attrs(path: Path) -> dict:
+    """The global attributes of a run file."""
+    with netCDF4.Dataset(path) as ds:
+        return {k: ds.getncattr(k) for k in ds.ncattrs()}
+
+
+def events(path: Path) -> tuple[list[int], list[str]]:
+    """The event log of a run file: kinds and messages."""
+    with netCDF4.Dataset(path) as ds:
+        return [int(k) for k in ds["event_kind"][:]], list(ds["event_message"][:])
 
 
 def n_restarts(path: Path) -> int:

@@ -190,6 +190,11 @@ class Simulation:
         return resume(out, **kwargs)
 
     # --- creating the dataset -------------------------------------------------------------
+    def open(self) -> None:
+        """Place the grains and create the dataset (what `FreshStart` does), for drivers
+        that step the engine themselves (scripts/bench_step.py)."""
+        self.create(Engine(self.scene))
+
     def create(self, engine: Engine, *, attrs: dict | None = None, note: str = "") -> None:
         """Create the dataset for the run that `engine` starts (its static part and the
         run_start event). `attrs` are added to the dataset's; `note` to its run_start.

@@ -6,22 +6,18 @@ from __future__ import annotations
 
 import os
 import shutil
-import subprocess
 import sys
 from pathlib import Path
 
-import netCDF4
 import pytest
 from kill_stress_module import load_kill_stress
 
 from sim import __version__
 from sim.checkpoint import read_checkpoint, write_checkpoint
 from sim.cli import main
-from sim.faults import ENV
 from sim.provenance import software_commit
 from sim.runfiles import RunFiles
 
-ROOT = Path(__file__).resolve().parents[2]
 ks = load_kill_stress()
 
 # 62 grains in a chute 12 long, 200 settling steps, a record every 100 steps
@@ -41,39 +37,20 @@ def whole(tmp_path_factory):
 
 def _first_part(tmp_path, steps=6000, fault=None) -> Path:
     out = tmp_path / "a.nc"
-    res = _sim_run(["--out", str(out), "--steps", str(steps), "--seed", "5", *TINY], fault)
+    res = ks.run_with_fault(["--out", str(out), "--steps", str(steps), "--seed", "5", *TINY], fault)
     assert res.returncode in (0, 130, -9), res.stderr
     return out
 
 
-def _sim_run(args, fault=None) -> subprocess.CompletedProcess:
-    env = ks.sim_env()
-    env.pop(ENV, None)
-    if fault:
-        env[ENV] = fault
-    return subprocess.run(ks.sim_run(*args), env=env, cwd=ROOT, capture_output=True, text=True,
-                          timeout=300)
-
-
-def _attrs(path) -> dict:
-    with netCDF4.Dataset(path) as ds:
-        return {k: ds.getncattr(k) for k in ds.ncattrs()}
-
-
-def _events(path) -> tuple[list[int], list[str]]:
-    with netCDF4.Dataset(path) as ds:
-        return [int(k) for k in ds["event_kind"][:]], list(ds["event_message"][:])
-
-
 def test_an_extended_run_equals_one_run_of_the_whole_length(tmp_path, whole):
     a = _first_part(tmp_path)
-    run_id = _attrs(a)["run_id"]
+    run_id = ks.attrs(a)["run_id"]
     assert main(["--extend", str(a), "--steps", "4000", "--quiet"]) == 0
     assert ks.compare_runs(whole, a, events=False) == []  # every data variable, attributes
-    attrs = _attrs(a)
-    assert attrs["run_id"] == run_id != _attrs(whole)["run_id"]  # the same run file
-    assert attrs["param_protocol_steps"] == 10000 and attrs["scene_json"] == _attrs(whole)["scene_json"]
-    kinds, messages = _events(a)
+    attrs = ks.attrs(a)
+    assert attrs["run_id"] == run_id != ks.attrs(whole)["run_id"]  # the same run file
+    assert attrs["param_protocol_steps"] == 10000 and attrs["scene_json"] == ks.attrs(whole)["scene_json"]
+    kinds, messages = ks.events(a)
     (extend,) = [m for k, m in zip(kinds, messages) if k == EXTEND]
     assert extend.startswith("extended by 4000 measured steps, from 6000 to 10000 (t = 6 to 10)")
     assert f"by software {__version__} (commit {software_commit()}) at 20" in extend
@@ -84,16 +61,16 @@ def test_an_extended_run_equals_one_run_of_the_whole_length(tmp_path, whole):
 
 def test_an_interrupted_run_extends_from_its_checkpoint(tmp_path, whole):
     a = _first_part(tmp_path, fault="step@3200:INT")
-    assert _attrs(a)["run_status"] == "interrupted"
+    assert ks.attrs(a)["run_status"] == "interrupted"
     assert main(["--extend", str(a), "--steps", "4000", "--quiet"]) == 0
     assert ks.compare_runs(whole, a, events=False) == []
-    kinds, _ = _events(a)
+    kinds, _ = ks.events(a)
     assert kinds.count(5) == 1 and kinds.count(EXTEND) == 1  # restart, extend
 
 
 def test_a_kill_inside_an_extension_resumes_into_it(tmp_path, whole):
     a = _first_part(tmp_path)
-    res = _sim_run(["--extend", str(a), "--steps", "4000", "-q"], "step@8000:KILL")
+    res = ks.run_with_fault(["--extend", str(a), "--steps", "4000", "-q"], "step@8000:KILL")
     assert res.returncode == -9, res.stderr
     assert main(["--resume", str(a), "--quiet"]) == 0
     assert ks.compare_runs(whole, a, events=False) == []
@@ -105,12 +82,12 @@ def test_a_kill_as_an_extension_begins_leaves_the_run_as_it_was(tmp_path):
     there (its length, its scene attributes), and it can be extended again."""
     a = _first_part(tmp_path)
     shutil.copy(a, tmp_path / "before.nc")
-    res = _sim_run(["--extend", str(a), "--steps", "4000", "-q"], "extend-reopened@1:KILL")
+    res = ks.run_with_fault(["--extend", str(a), "--steps", "4000", "-q"], "extend-reopened@1:KILL")
     assert res.returncode == -9, res.stderr
     assert RunFiles(a).part.exists() and not a.exists()
     assert main(["--resume", str(a), "--quiet"]) == 0
     assert ks.compare_runs(tmp_path / "before.nc", a, events=False) == []
-    assert _attrs(a)["param_protocol_steps"] == 6000
+    assert ks.attrs(a)["param_protocol_steps"] == 6000
 
 
 def test_a_state_saved_elsewhere_is_refused_unless_asked(tmp_path, capsys):
@@ -129,9 +106,9 @@ def test_a_state_saved_elsewhere_is_refused_unless_asked(tmp_path, capsys):
         "pass --allow-inexact to continue anyway (the dataset then records it)")
     assert a.read_bytes() == before
     assert main(["--extend", str(a), "--steps", "400", "--allow-inexact", "--quiet"]) == 0
-    attrs = _attrs(a)
+    attrs = ks.attrs(a)
     assert "numba_version 0.1.0 then" in attrs["inexact_continuation"]
-    kinds, messages = _events(a)
+    kinds, messages = ks.events(a)
     assert "NOT bit-identical to one run of the whole length" in messages[kinds.index(EXTEND)]
 
 

@@ -8,8 +8,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import subprocess
-from pathlib import Path
 
 import netCDF4
 import numpy as np
@@ -18,10 +16,8 @@ from kill_stress_module import load_kill_stress
 
 from datasets import identity
 from sim.cli import main
-from sim.faults import ENV
 from sim.initial_state import derived_scene_key
 
-ROOT = Path(__file__).resolve().parents[2]
 ks = load_kill_stress()
 
 TINY = ["--set", "grains.n_small=60", "--set", "grains.n_large=2", "--set", "chute.length=12",
@@ -47,11 +43,6 @@ def _read(path, *names):
         return attrs, {n: np.asarray(ds[n][:]) for n in names if n in ds.variables}
 
 
-def _events(path):
-    with netCDF4.Dataset(path) as ds:
-        return [int(k) for k in ds["event_kind"][:]], list(ds["event_message"][:])
-
-
 def test_a_run_starts_from_the_last_record_and_records_its_parent(tmp_path, parents):
     a, _ = parents
     c = tmp_path / "c.nc"
@@ -68,7 +59,7 @@ def test_a_run_starts_from_the_last_record_and_records_its_parent(tmp_path, pare
     assert pc["param_protocol_beta_deg"] == 24.0 and pc["param_protocol_settle_steps"] == 0
     assert pc["scene_key"] == derived_scene_key(pc["scene_json"], pa["scene_key"],
                                                 va["time"][-1]) != pa["scene_key"]
-    kinds, messages = _events(c)
+    kinds, messages = ks.events(c)
     assert 1 not in kinds and 2 not in kinds  # no settling
     assert f"started from {a} at t = 0.6 (record 6, step 800): its exact saved state" in messages[0]
     assert "gravity rotated to beta = 24 deg" in messages[kinds.index(3)]
@@ -100,7 +91,7 @@ def test_a_run_starts_from_any_record_with_its_per_grain_values(tmp_path, parent
         assert vc[name][0].tobytes() == va[name][k].tobytes(), name
     np.testing.assert_allclose(vc["x"][0], va["x"][k], rtol=0, atol=1e-12)  # re-wrapped
     assert vc["step"][0] == 0 and pc["parent_time"] == pytest.approx(0.3)
-    _, messages = _events(c)
+    _, messages = ks.events(c)
     assert ("its per-grain record; forces and neighbour lists rebuilt (the exact state was "
             "not used: a run keeps its exact state for its last record only)") in messages[0]
 
@@ -180,9 +171,7 @@ def test_a_killed_run_from_a_state_resumes_to_the_same_dataset(tmp_path, parents
     ref = tmp_path / "ref.nc"
     assert main([*args, "--out", str(ref), *Q]) == 0
     out = tmp_path / "run.nc"
-    env = {**ks.sim_env(), ENV: fault}
-    res = subprocess.run(ks.sim_run(*args, "--out", str(out), *Q), env=env, cwd=ROOT,
-                         capture_output=True, text=True, timeout=300)
+    res = ks.run_with_fault([*args, "--out", str(out), *Q], fault)
     assert res.returncode == -signal.SIGKILL, res.stderr
     assert main(["--resume", str(out), "--quiet"]) == 0
     ignored = ks.IGNORED_ATTRS

@@ -20,7 +20,6 @@ import xarray as xr
 from kill_stress_module import load_kill_stress
 
 from sim.checkpoint import read_checkpoint
-from sim.faults import ENV
 from sim.runfiles import RunFiles
 
 pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
@@ -38,15 +37,6 @@ def reference(tmp_path_factory):
     return ref
 
 
-def _sim_run(args: list[str], fault: str | None = None) -> subprocess.CompletedProcess:
-    env = ks.sim_env()
-    env.pop(ENV, None)
-    if fault:
-        env[ENV] = fault
-    return subprocess.run(ks.sim_run(*args), env=env, cwd=ROOT, capture_output=True,
-                          text=True, timeout=300)
-
-
 def _check_left(ref: Path, out: Path) -> int:
     """The dataset a stopped run leaves is readable and holds the reference's records."""
     files = RunFiles(out)
@@ -61,7 +51,7 @@ def _check_left(ref: Path, out: Path) -> int:
 
 
 def _finish(ref: Path, out: Path) -> None:
-    res = _sim_run(["--resume", str(out), "-q"])
+    res = ks.run_with_fault(["--resume", str(out), "-q"])
     assert res.returncode == 0, res.stderr
     assert ks.compare_runs(ref, out) == []
     assert ks.leftovers(out) == []
@@ -88,7 +78,7 @@ def test_sigkill_at_a_named_moment_then_resume_is_identical(tmp_path, reference,
     out = tmp_path / "run.nc"
     for k, fault in enumerate(KILLS[moment]):
         args = ["--out", str(out), *FRESH] if k == 0 else ["--resume", str(out), "-q"]
-        res = _sim_run(args, fault)
+        res = ks.run_with_fault(args, fault)
         assert res.returncode == -signal.SIGKILL, f"{moment}, stop {k}: {res.returncode}\n{res.stderr}"
         _check_left(reference, out)
     _finish(reference, out)
@@ -99,12 +89,12 @@ def test_sigkill_before_anything_exists_then_run_again(tmp_path, reference):
     temporary file exists, --resume says so, and running the scene again gives the same
     dataset and replaces the temporary file."""
     out = tmp_path / "run.nc"
-    res = _sim_run(["--out", str(out), *FRESH], "checkpoint-tmp@1:KILL")
+    res = ks.run_with_fault(["--out", str(out), *FRESH], "checkpoint-tmp@1:KILL")
     assert res.returncode == -signal.SIGKILL, res.stderr
     assert not RunFiles(out).any_exist()
-    res = _sim_run(["--resume", str(out), "-q"])
+    res = ks.run_with_fault(["--resume", str(out), "-q"])
     assert res.returncode == 2 and "nothing to resume" in res.stderr
-    assert _sim_run(["--out", str(out), *FRESH]).returncode == 0
+    assert ks.run_with_fault(["--out", str(out), *FRESH]).returncode == 0
     assert ks.compare_runs(reference, out) == []
     assert ks.leftovers(out) == []
 
@@ -128,7 +118,7 @@ def test_sigint_and_sigterm_stop_cleanly_and_resume_identically(tmp_path, refere
     """The signal arrives while the run is at step 2300 (a boundary): the run writes that
     record, a checkpoint, closes as interrupted (exit 130) and loses nothing."""
     out = tmp_path / "run.nc"
-    res = _sim_run(["--out", str(out), *FRESH], f"step@2300:{sig}")
+    res = ks.run_with_fault(["--out", str(out), *FRESH], f"step@2300:{sig}")
     assert res.returncode == 130, res.stderr
     assert "Traceback" not in res.stderr
     assert f"continue with: sim-run --resume {out}" in res.stderr
@@ -146,7 +136,7 @@ def test_a_second_signal_stops_at_once(tmp_path, reference):
     the record is synced, stops there without the checkpoint: the resume goes back to the
     previous checkpoint and writes the same records again."""
     out = tmp_path / "run.nc"
-    res = _sim_run(["--out", str(out), *FRESH], "step@2300:INT,record-synced@14:INT")
+    res = ks.run_with_fault(["--out", str(out), *FRESH], "step@2300:INT,record-synced@14:INT")
     assert res.returncode == 130, res.stderr
     with netCDF4.Dataset(out) as ds:
         assert ds.run_status == "interrupted"

@@ -79,11 +79,6 @@ def _interrupt(tmp_path, scene, step, *, every=2, direct=False) -> Path:
     return out
 
 
-def _events(path):
-    with netCDF4.Dataset(path) as ds:
-        return [int(k) for k in ds["event_kind"][:]], list(ds["event_message"][:])
-
-
 # --- the engine's state ----------------------------------------------------------------
 
 
@@ -128,13 +123,13 @@ def test_resumed_run_is_identical_to_an_uninterrupted_one(tmp_path, stop_step, s
     scene = _scene(**sections)
     ref = _reference(tmp_path, scene)
     out = _interrupt(tmp_path, scene, stop_step)
-    kinds, _ = _events(out)
+    kinds, _ = ks.events(out)
     assert kinds[-1] == 6  # run_end: interrupted
     assert checkpoint_path(out).exists()
     path = Simulation.resume(out, checkpoint_every=3).run()
     assert path == out
     assert ks.compare_runs(ref, out) == []
-    kinds, messages = _events(out)
+    kinds, messages = ks.events(out)
     assert kinds.count(5) == 1  # one restart entry
     restart = messages[kinds.index(5)]
     assert restart.startswith("resumed from the checkpoint at step")
@@ -154,7 +149,7 @@ def test_a_plain_keyboard_interrupt_resumes_from_the_last_checkpoint(tmp_path):
     assert ckpt.n_records < n_before  # the records after it are written again
     Simulation.resume(out).run()
     assert ks.compare_runs(ref, out) == []
-    _, messages = _events(out)
+    _, messages = ks.events(out)
     d = n_before - ckpt.n_records
     assert any(f"the {d} record{'s' if d != 1 else ''} and" in m for m in messages)
 
@@ -169,7 +164,7 @@ def test_resume_twice_and_resume_a_resumed_run(tmp_path):
         sim.run()
     Simulation.resume(out).run()
     assert ks.compare_runs(ref, out) == []
-    assert _events(out)[0].count(5) == 2
+    assert ks.events(out)[0].count(5) == 2
 
 
 def test_resume_without_a_checkpoint_starts_again(tmp_path):
@@ -179,7 +174,7 @@ def test_resume_without_a_checkpoint_starts_again(tmp_path):
     checkpoint_path(out).unlink()
     Simulation.resume(out).run()
     assert ks.compare_runs(ref, out) == []
-    kinds, messages = _events(out)
+    kinds, messages = ks.events(out)
     assert kinds[:2] == [0, 5] and "without a checkpoint" in messages[1]
 
 
@@ -408,7 +403,7 @@ def test_a_write_that_fails_is_reported_and_recovered(tmp_path, growing_referenc
     assert "sim-run --resume" in err[1]
     res = _resume_to_end(out)
     assert ks.compare_runs(growing_reference, out) == []
-    _, messages = _events(out)
+    _, messages = ks.events(out)
     if Path(f"{out}.part.unreadable").exists():
         assert any("was unreadable" in m and "starts again from step 0" in m for m in messages)
 
@@ -478,5 +473,5 @@ def test_flush_events_are_neither_lost_nor_doubled(tmp_path):
     assert 100 < ckpt.n_records < 200
     Simulation.resume(out, checkpoint_every=40).run()
     assert ks.compare_runs(ref, out) == []
-    kinds, _ = _events(out)
+    kinds, _ = ks.events(out)
     assert kinds.count(4) == 2 and kinds.count(5) == 1

@@ -7,7 +7,6 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-import netCDF4
 import pytest
 
 from sim.cli import main
@@ -32,19 +31,9 @@ def spec(name, **extra):
             "grid": {"beta": [20.0, 24.0]}, **extra}
 
 
-def _attrs(path) -> dict:
-    with netCDF4.Dataset(path) as ds:
-        return {k: ds.getncattr(k) for k in ds.ncattrs()}
-
-
-def _events(path) -> tuple[list[int], list[str]]:
-    with netCDF4.Dataset(path) as ds:
-        return [int(k) for k in ds["event_kind"][:]], list(ds["event_message"][:])
-
-
 def same_data(a, b) -> list[str]:
     """Differences in the data variables (not the event log, not the attributes)."""
-    every = frozenset(_attrs(a)) | frozenset(_attrs(b))
+    every = frozenset(ks.attrs(a)) | frozenset(ks.attrs(b))
     return ks.compare_runs(a, b, ignored_attrs=every, events=False)
 
 
@@ -67,17 +56,17 @@ def test_each_seed_settles_once(sweeps):
     for seed in (1, 2):
         files = [r.path for r in once.runs if r.seed == seed] + \
                 [p.path for p in once.piles if p.seed == seed]
-        settles = sum(_events(f)[0].count(SETTLE_START) for f in files)
+        settles = sum(ks.events(f)[0].count(SETTLE_START) for f in files)
         assert settles == 1, seed  # the pile's; the slopes start from it
         for run in once.runs:
             if run.seed == seed:
-                attrs = _attrs(run.path)
+                attrs = ks.attrs(run.path)
                 pile = next(p for p in once.piles if p.seed == seed)
-                assert attrs["pile_run_id"] == _attrs(pile.path)["run_id"]
+                assert attrs["pile_run_id"] == ks.attrs(pile.path)["run_id"]
                 assert attrs["pile_path"] == str(Path(pile.path).resolve())
-                assert "settled pile from" in _events(run.path)[1][0]
+                assert "settled pile from" in ks.events(run.path)[1][0]
     for run in each.runs:  # without settle once, every run settles
-        assert _events(run.path)[0].count(SETTLE_START) == 1
+        assert ks.events(run.path)[0].count(SETTLE_START) == 1
 
 
 def test_a_settle_once_run_is_the_run_that_settles_itself(sweeps):
@@ -88,7 +77,7 @@ def test_a_settle_once_run_is_the_run_that_settles_itself(sweeps):
         assert same_data(b.path, a.path) == [], a.label
         ignored = ks.IGNORED_ATTRS | {"pile_run_id", "pile_path"}
         assert ks.compare_runs(b.path, a.path, ignored_attrs=ignored, events=False) == []
-        assert _attrs(a.path)["scene_key"] == _attrs(b.path)["scene_key"]
+        assert ks.attrs(a.path)["scene_key"] == ks.attrs(b.path)["scene_key"]
 
 
 def test_the_slopes_equal_runs_started_from_the_pile(sweeps, tmp_path):
@@ -100,7 +89,7 @@ def test_the_slopes_equal_runs_started_from_the_pile(sweeps, tmp_path):
                      "--steps", "400", "--set", 'output.grain_fields=["y", "vx"]', "--out",
                      str(out), "--quiet"]) == 0
         assert same_data(run.path, out) == [], run.label
-        assert _attrs(out)["parent_run_id"] == _attrs(pile.path)["run_id"]
+        assert ks.attrs(out)["parent_run_id"] == ks.attrs(pile.path)["run_id"]
 
 
 def test_a_pile_that_cannot_serve_means_settling_again(tmp_path, sweeps):
@@ -108,7 +97,7 @@ def test_a_pile_that_cannot_serve_means_settling_again(tmp_path, sweeps):
     slope = load_sweep(spec("fallback", seeds=1), tmp_path).runs[1]
     result = execute_run(slope, pile=str(tmp_path / "no_such_pile.nc"))
     assert result["status"] == "completed" and result["settled"] is True
-    kinds, messages = _events(slope.path)
+    kinds, messages = ks.events(slope.path)
     assert "settles itself: the pile" in messages[0] and kinds.count(SETTLE_START) == 1
     same_run = next(r for r in each.runs if r.label == slope.label)
     assert same_data(same_run.path, slope.path) == []
