@@ -498,7 +498,8 @@ def _run(sim, args, scene, out: Path, start: float) -> int:
         first = sim.resumed_from_step if sim.resumed_from_step is not None else sim.settle_from
         steps = sim.engine.step - first
         n = sim.engine.state.n_mobile
-        how = f"resumed at step {sim.resumed_from_step}, " if sim.resumed_from_step is not None else ""
+        how = "" if sim.resumed_from_step is None else (
+            f"extended from step {first}, " if args.extend else f"resumed at step {first}, ")
         print(f"sim-run: wrote {path} ({sim.writer.n_records} records, {how}{steps} steps in "
               f"{wall:.1f} s, {wall / max(steps, 1) / n * 1e9:.0f} ns per grain-step incl. setup)",
               file=sys.stderr)

@@ -475,3 +475,15 @@ def test_flush_events_are_neither_lost_nor_doubled(tmp_path):
     assert ks.compare_runs(ref, out) == []
     kinds, _ = ks.events(out)
     assert kinds.count(4) == 2 and kinds.count(5) == 1
+
+
+def test_every_run_file_has_its_own_run_id_and_resume_keeps_it(tmp_path):
+    scene = _scene()
+    a, b = _reference(tmp_path, scene, "a.nc"), _reference(tmp_path, scene, "b.nc")
+    ids = [ks.attrs(p)["run_id"] for p in (a, b)]
+    assert ids[0] != ids[1] and all(len(i) == 32 and int(i, 16) >= 0 for i in ids)
+    assert ks.compare_runs(a, b) == []  # the same scene and seed: the same data
+    out = _interrupt(tmp_path, scene, 900)
+    run_id = ks.attrs(out)["run_id"]
+    Simulation.resume(out).run()
+    assert ks.attrs(out)["run_id"] == run_id

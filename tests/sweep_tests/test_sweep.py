@@ -183,9 +183,9 @@ def test_cli_interrupt_then_restart_finishes_without_redoing(tmp_path):
     """Deterministic (sim.faults): the long runs hold at step 1000 until they are asked to
     stop, and the client interrupts itself (SIGINT) once the second run has finished, so
     that some runs are complete and the others in progress or not started, every time."""
-    spec = tiny_spec(name="intr", seeds=3, grid={"beta": [22.0]}, settle_once=False,
+    spec = tiny_spec(name="intr", seeds=2, grid={"beta": [22.0]}, settle_once=False,
                      variants=[{"name": "short", "set": {"protocol": {"steps": 200}}},
-                               {"name": "long", "set": {"protocol": {"steps": 4000}}}])
+                               {"name": "long", "set": {"protocol": {"steps": 2000}}}])
     path = write_toml(tmp_path / "intr.toml", spec)
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "sim.sweep_cli", str(path), "--out", str(out),
@@ -198,7 +198,7 @@ def test_cli_interrupt_then_restart_finishes_without_redoing(tmp_path):
     states = {r.label: file_state(r.path, r.key)[0] for r in sweep.runs}
     short = {k: v for k, v in states.items() if k.startswith("short")}
     long = {k: v for k, v in states.items() if k.startswith("long")}
-    assert sum(v == "complete" for v in short.values()) >= 2, states
+    assert set(short.values()) == {"complete"}, states
     assert "complete" not in long.values(), states  # they held until the stop
     assert set(long.values()) <= {"interrupted", "missing"}, states
     assert "interrupted" in long.values(), states
