@@ -54,10 +54,11 @@ from sim.stability import Load
 # and the chute's period come from the state).
 LOCKED = ("grains", "chute.length", "chute.base", "chute.base_diameter", "chute.base_spacing")
 # Entries the engine's saved state does not depend on: a new scene that differs from the
-# parent's only in these can take the parent's exact state.
+# parent's only in these can take the parent's exact state (gravity enters the kicks, not
+# the saved contact forces).
 EXACT_FREE = (("name", None), ("seed", None), ("protocol", "beta_deg"), ("protocol", "steps"),
-              ("protocol", "settle_steps"), ("output", "grain_fields"),
-              ("output", "interval"), ("output", "profile_stride"))
+              ("protocol", "settle_steps"), ("protocol", "g"), ("protocol", "gravity"),
+              ("output", "grain_fields"), ("output", "interval"), ("output", "profile_stride"))
 # Entries that do not change settling: slopes whose scenes differ only in these share one
 # settled pile (sim.sweep).
 SETTLE_FREE = (("name", None), ("protocol", "beta_deg"), ("protocol", "steps"),

@@ -18,17 +18,20 @@ import os
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from datasets import cf, schema
 from datasets.writer import OutputLock, OutputLockedError, RunWriter
 from sim import __version__, faults
 from sim.checkpoint import PHASE_INIT, PHASE_MEASURE, CheckpointError, read_checkpoint
-from sim.config import ConfigError, Scene, merge, scene_from_dict
+from sim.config import ConfigError, Scene, merge, scene_from_dict, validate_scene
 from sim.engine import Engine
 from sim.provenance import continuation_differences, differences, software_commit
 from sim.runfile_probe import (FOREIGN, LOCKED, UNREADABLE, ProbeError, RunFileInfo,
                                RunFileProblem, prepare_resume, run_file_info)
 from sim.runfiles import UNREADABLE_SUFFIX, RunFiles
 from sim.simulation import Simulation, Start, scene_of_dataset, scene_parameter_attributes
+from sim.stability import Load
 
 _HINTS = {LOCKED: "; is another program writing it?",
           FOREIGN: "; it is not a dataset sim-run can continue"}
@@ -355,9 +358,19 @@ def _same_but_length(a, b) -> bool:
 
 
 def _scene_of_checkpoint(ckpt, files: RunFiles) -> Scene:
+    """The checkpoint's scene, validated as it was when the run began: a run that started
+    from a saved state against that state's speeds, not the fall from its placement."""
     try:
-        return scene_from_dict(ckpt.scene_data)
-    except (ConfigError, ValueError) as exc:
+        scene = scene_from_dict(ckpt.scene_data, validate=False)
+        load = None
+        if "parent_time" in ckpt.meta.get("simulation", {}).get("attrs", {}):
+            arrays, _ = ckpt.engine_state()
+            vx, vy = arrays["state.vx"], arrays["state.vy"]
+            load = Load(float(np.max(np.hypot(vx, vy))) if vx.size else 0.0,
+                        "the run's saved state (its fastest grain)")
+        validate_scene(scene, load=load)
+        return scene
+    except (ConfigError, ValueError, KeyError) as exc:
         raise ResumeError(f"cannot resume {files.out}: the scene of the checkpoint "
                           f"{files.checkpoint} is not valid here: {exc}") from None
 

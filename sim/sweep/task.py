@@ -68,8 +68,9 @@ def execute_run(run: RunSpec, cancel_name: str | None = None,
 def _resumable(out: Path, run: RunSpec, progress, command: str):
     """A Simulation continuing this run from its checkpoint (left by a kill or a stop), or
     None when there is none of the same run; then the run starts from step 0."""
-    if not RunFiles(out).checkpoint.exists():
-        return None
+    files = RunFiles(out)
+    if not files.checkpoint.exists() or files.dataset() is None:
+        return None  # nothing to continue (a state without its dataset is replaced)
     try:
         from sim.resume import resume
 

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 
 import netCDF4
 import numpy as np
@@ -164,16 +163,22 @@ def test_runs_from_piles_of_one_scene_form_one_ensemble(tmp_path):
     assert identity.scene_key(scene) != kids["c5"]["scene_key"]
 
 
-@pytest.mark.parametrize("fault", ["dataset-created@1:KILL", "step@300:KILL"])
-def test_a_killed_run_from_a_state_resumes_to_the_same_dataset(tmp_path, parents, fault):
+@pytest.mark.parametrize("when, extra, fault", [
+    ("@0.2", ["--set", "beta=24"], "dataset-created@1:KILL"),
+    ("@0.2", ["--set", "beta=24"], "step@300:KILL"),
+    # the exact state under 40 x the gravity: the time-step check takes the state's own
+    # speeds, not the fall from a placement (which g = 400 at this dt could not take)
+    ("", ["--set", "g=400"], "step@900:KILL"),
+], ids=["before-its-first-record", "mid-run", "exact-state-strong-gravity"])
+def test_a_killed_run_from_a_state_resumes_to_the_same_dataset(tmp_path, parents, when, extra,
+                                                                fault):
     a, _ = parents
-    args = ["--initial-state", f"{a}@0.2", "--set", "beta=24", "--steps", "500"]
+    args = ["--initial-state", f"{a}{when}", *extra, "--steps", "500"]
     ref = tmp_path / "ref.nc"
     assert main([*args, "--out", str(ref), *Q]) == 0
     out = tmp_path / "run.nc"
     res = ks.run_with_fault([*args, "--out", str(out), *Q], fault)
-    assert res.returncode == -signal.SIGKILL, res.stderr
+    assert res.returncode == -9, res.stderr
     assert main(["--resume", str(out), "--quiet"]) == 0
-    ignored = ks.IGNORED_ATTRS
-    assert ks.compare_runs(ref, out, ignored_attrs=ignored) == []
-    assert _read(out)[0]["parent_run_id"] == _read(a)[0]["run_id"]
+    assert ks.compare_runs(ref, out) == []
+    assert ks.attrs(out)["parent_run_id"] == ks.attrs(a)["run_id"]
