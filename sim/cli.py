@@ -67,8 +67,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "machine (the result then differs from one longer run; the dataset "
                         "records it)")
     p.add_argument("--checkpoint-every", type=str, default=None, metavar="N",
-                   help="intervals (records) between checkpoints; 0: only at the start and "
-                        "after the first record (default %d)" % DEFAULT_CHECKPOINT_EVERY)
+                   help="intervals (records) between checkpoints; 0: only at the start, "
+                        "after the first record and after the last (default %d)"
+                        % DEFAULT_CHECKPOINT_EVERY)
     p.add_argument("--force", action="store_true", help="overwrite an existing --out")
     p.add_argument("--mkdir", action="store_true",
                    help="create the folder of --out if it does not exist")
@@ -380,8 +381,10 @@ def _main(argv: list[str] | None) -> int:
             given = [f for name, f in _SCENE_OPTIONS.items() if getattr(args, name)
                      and not (name == "steps" and args.extend)]
             if given:
+                hint = (f" (to run it longer: sim-run --extend {args.resume} --steps N)"
+                        if args.resume and "--steps" in given else "")
                 raise ConfigError([f"{flag} takes the scene and the output from the run "
-                                   f"itself; drop {', '.join(given)}"])
+                                   f"itself; drop {', '.join(given)}{hint}"])
             extra_steps = _parse_extra_steps(args.steps) if args.extend else 0
             scene, start_info = None, {}
         else:

@@ -125,6 +125,13 @@ def test_extend_options(tmp_path, capsys, args, expected):
     assert capsys.readouterr().err.splitlines() == [f"sim-run: error: {expected}"]
 
 
+def test_resume_with_more_steps_points_to_extend(tmp_path, capsys):
+    assert main(["--resume", str(tmp_path / "a.nc"), "--steps", "40000"]) == 2
+    assert capsys.readouterr().err.splitlines() == [
+        f"sim-run: error: --resume takes the scene and the output from the run itself; drop "
+        f"--steps (to run it longer: sim-run --extend {tmp_path / 'a.nc'} --steps N)"]
+
+
 def test_extend_needs_the_saved_state(tmp_path, capsys):
     a = _first_part(tmp_path, steps=300)
     RunFiles(a).checkpoint.unlink()
