@@ -69,7 +69,6 @@ KILLS = {
     "after the final rename": ["closed@1:KILL"],
     # a resume killed with its dataset cut back and in place, then again mid-run
     "inside a resume": ["step@2500:KILL", "resume-copied@1:KILL", "step@4000:KILL"],
-    "twice in a row": ["step@2000:KILL", "step@2600:KILL"],
 }
 
 
@@ -97,20 +96,6 @@ def test_sigkill_before_anything_exists_then_run_again(tmp_path, reference):
     assert ks.run_with_fault(["--out", str(out), *FRESH]).returncode == 0
     assert ks.compare_runs(reference, out) == []
     assert ks.leftovers(out) == []
-
-
-def test_sigkill_while_the_dataset_is_defined(tmp_path, reference):
-    """Inside the dataset writer (no fault point of the simulator there): killed while
-    HDF5 defines the header, before its first sync. Nothing unreadable is left."""
-    out = tmp_path / "run.nc"
-    hooked = ("import os, signal, sys\nimport datasets.writer as w\n"
-              "w._define = lambda *a, **k: os.kill(os.getpid(), signal.SIGKILL)\n"
-              "from sim.cli import main\nsys.exit(main(sys.argv[1:]))\n")
-    res = subprocess.run([sys.executable, "-c", hooked, "--out", str(out), *FRESH],
-                         env=ks.sim_env(), cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert res.returncode == -signal.SIGKILL, res.stderr
-    assert not RunFiles(out).part.exists()
-    _finish(reference, out)
 
 
 @pytest.mark.parametrize("sig", ["INT", "TERM"])

@@ -7,8 +7,6 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-import pytest
-
 from sim.cli import main
 from sim.sweep import execute_run, load_sweep, run_sweeps
 
@@ -37,40 +35,35 @@ def same_data(a, b) -> list[str]:
     return ks.compare_runs(a, b, ignored_attrs=every, events=False)
 
 
-@pytest.fixture(scope="module")
-def sweeps(tmp_path_factory):
-    root = tmp_path_factory.mktemp("settle_once")
-    once = load_sweep(spec("once"), root / "a")
-    each = load_sweep(spec("each", settle_once=False), root / "b")
-    # apart, and without reuse: the same runs would otherwise be computed once and linked
+def test_a_beta_sweep_settles_each_seed_once_and_every_slope_is_the_run_that_settles_itself(
+        tmp_path):
+    """One sweep with settle once (on a cluster) and the same runs each settling itself
+    (apart, in this process: in one call the same runs would be computed once and
+    linked); one test, so that the sweep runs once whatever the test workers."""
+    once = load_sweep(spec("once"), tmp_path / "a")
+    each = load_sweep(spec("each", settle_once=False), tmp_path / "b")
     report = run_sweeps([once], n_workers=2, progress=False, reuse=False)
     assert report.ok, [o.reason for o in report.failed]
-    assert run_sweeps([each], n_workers=2, progress=False, reuse=False).ok
-    return root, once, each, report
+    for run in each.runs:
+        assert execute_run(run)["status"] == "completed"
 
-
-def test_each_seed_settles_once(sweeps):
-    root, once, each, report = sweeps
+    # one settle a seed: the pile's, run first; the slopes start from it
     assert [p.label for p in once.piles] == ["pile_s1", "pile_s2"] and each.piles == []
     assert report.count("completed", role="pile") == 2
     for seed in (1, 2):
-        files = [r.path for r in once.runs if r.seed == seed] + \
-                [p.path for p in once.piles if p.seed == seed]
-        settles = sum(ks.events(f)[0].count(SETTLE_START) for f in files)
-        assert settles == 1, seed  # the pile's; the slopes start from it
-        for run in once.runs:
-            if run.seed == seed:
-                attrs = ks.attrs(run.path)
-                pile = next(p for p in once.piles if p.seed == seed)
-                assert attrs["pile_run_id"] == ks.attrs(pile.path)["run_id"]
-                assert attrs["pile_path"] == str(Path(pile.path).resolve())
-                assert "settled pile from" in ks.events(run.path)[1][0]
+        pile = next(p for p in once.piles if p.seed == seed)
+        slopes = [r for r in once.runs if r.seed == seed]
+        assert sum(ks.events(f)[0].count(SETTLE_START)
+                   for f in [pile.path, *(r.path for r in slopes)]) == 1, seed
+        for run in slopes:
+            attrs = ks.attrs(run.path)
+            assert attrs["pile_run_id"] == ks.attrs(pile.path)["run_id"]
+            assert attrs["pile_path"] == str(Path(pile.path).resolve())
+            assert "settled pile from" in ks.events(run.path)[1][0]
     for run in each.runs:  # without settle once, every run settles
         assert ks.events(run.path)[0].count(SETTLE_START) == 1
 
-
-def test_a_settle_once_run_is_the_run_that_settles_itself(sweeps):
-    root, once, each, _ = sweeps
+    # each slope is bit for bit the run that settles itself, with the same identity
     for a, b in zip(once.runs, each.runs):
         assert a.label == b.label and a.key == b.key  # one trajectory, reusable as either
         assert not Path(a.path).samefile(b.path)
@@ -79,9 +72,7 @@ def test_a_settle_once_run_is_the_run_that_settles_itself(sweeps):
         assert ks.compare_runs(b.path, a.path, ignored_attrs=ignored, events=False) == []
         assert ks.attrs(a.path)["scene_key"] == ks.attrs(b.path)["scene_key"]
 
-
-def test_the_slopes_equal_runs_started_from_the_pile(sweeps, tmp_path):
-    root, once, _, _ = sweeps
+    # and equals the run --initial-state makes from its pile
     for run in once.runs:
         pile = next(p for p in once.piles if p.seed == run.seed)
         out = tmp_path / f"{run.label}.nc"
@@ -92,14 +83,14 @@ def test_the_slopes_equal_runs_started_from_the_pile(sweeps, tmp_path):
         assert ks.attrs(out)["parent_run_id"] == ks.attrs(pile.path)["run_id"]
 
 
-def test_a_pile_that_cannot_serve_means_settling_again(tmp_path, sweeps):
-    root, once, each, _ = sweeps
-    slope = load_sweep(spec("fallback", seeds=1), tmp_path).runs[1]
+def test_a_pile_that_cannot_serve_means_settling_again(tmp_path):
+    slope = load_sweep(spec("fallback", seeds=1), tmp_path / "a").runs[1]
     result = execute_run(slope, pile=str(tmp_path / "no_such_pile.nc"))
     assert result["status"] == "completed" and result["settled"] is True
     kinds, messages = ks.events(slope.path)
     assert "settles itself: the pile" in messages[0] and kinds.count(SETTLE_START) == 1
-    same_run = next(r for r in each.runs if r.label == slope.label)
+    same_run = load_sweep(spec("fallback", seeds=1, settle_once=False), tmp_path / "b").runs[1]
+    assert execute_run(same_run)["status"] == "completed"
     assert same_data(same_run.path, slope.path) == []
 
 
