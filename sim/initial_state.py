@@ -304,7 +304,7 @@ class StateStart(Start):
             eng.tilt_step = eng.step  # the clock of the new run starts here
             sim.settle_from = sim.settle_until = eng.step
             sim.settles = False
-            how = "its exact saved state (the run continues the parent's trajectory)"
+            how = "its exact saved state"
         else:
             eng = Engine(sc, grains=grains_of_record(p, sc))
             how = (f"its per-grain record; forces and neighbour lists rebuilt (the exact "

@@ -366,8 +366,11 @@ def _share_piles(sweep: Sweep, parts_of: dict, problems: list[str]) -> None:
             continue
         first = parts_of[members[0].label]
         common = [p for k, (free, p) in enumerate(first) if not free
-                  and all(parts_of[m.label][k][1] == p for m in members)]
+                  and all(k < len(parts_of[m.label]) and parts_of[m.label][k][1] == p
+                          for m in members)]
         label = "_".join(["pile", *common])
+        if any(p.label == label for p in sweep.piles):  # two groups alike in their labels
+            label = f"{label}_{len(sweep.piles)}"
         try:
             sc = scene_from_dict(pile_scene(members[0].scene))
         except ConfigError as exc:
