@@ -21,17 +21,23 @@ from kill_stress_module import load_kill_stress
 from sim_scenes import small_scene_data
 
 from datasets.writer import OutputLock, OutputLockedError
-from sim.checkpoint import checkpoint_path, read_checkpoint, write_checkpoint
+from sim.checkpoint import read_checkpoint, write_checkpoint
 from sim.cli import main
 from sim.config import scene_from_dict
 from sim.engine import Engine
 from sim.presets import list_presets, preset_data
-from sim.simulation import AlreadyCompleteError, ResumeError, Simulation
+from sim.resume import AlreadyCompleteError, ResumeError
+from sim.runfiles import RunFiles
+from sim.simulation import Simulation
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
 ks = load_kill_stress()
+
+
+def checkpoint_path(out) -> Path:
+    return RunFiles(out).checkpoint
 
 
 def _scene(**sections):
@@ -51,12 +57,13 @@ def _stop_at(step: int, *, direct: bool = False):
     KeyboardInterrupt itself, as a plain Ctrl-C in Python would)."""
     holder = {}
 
-    def progress(now, total):
-        if now >= step and not holder.get("done"):
+    def progress(phase, done, total):
+        sim = holder["sim"]
+        if sim.engine.step >= step and not holder.get("done"):
             holder["done"] = True
             if direct:
                 raise KeyboardInterrupt("test")
-            holder["sim"].request_stop(signal.SIGINT)
+            sim.request_stop(signal.SIGINT)
 
     return holder, progress
 
@@ -70,11 +77,6 @@ def _interrupt(tmp_path, scene, step, *, every=2, direct=False) -> Path:
     with netCDF4.Dataset(out) as ds:
         assert ds.run_status == "interrupted"
     return out
-
-
-def _events(path):
-    with netCDF4.Dataset(path) as ds:
-        return [int(k) for k in ds["event_kind"][:]], list(ds["event_message"][:])
 
 
 # --- the engine's state ----------------------------------------------------------------
@@ -121,18 +123,20 @@ def test_resumed_run_is_identical_to_an_uninterrupted_one(tmp_path, stop_step, s
     scene = _scene(**sections)
     ref = _reference(tmp_path, scene)
     out = _interrupt(tmp_path, scene, stop_step)
-    kinds, _ = _events(out)
+    kinds, _ = ks.events(out)
     assert kinds[-1] == 6  # run_end: interrupted
     assert checkpoint_path(out).exists()
     path = Simulation.resume(out, checkpoint_every=3).run()
     assert path == out
     assert ks.compare_runs(ref, out) == []
-    kinds, messages = _events(out)
+    kinds, messages = ks.events(out)
     assert kinds.count(5) == 1  # one restart entry
     restart = messages[kinds.index(5)]
     assert restart.startswith("resumed from the checkpoint at step")
     assert "was interrupted" in restart
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["ref.nc", "run.nc"]
+    # a completed run keeps its final state, nothing else
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ref.nc", "ref.nc.ckpt", "run.nc",
+                                                          "run.nc.ckpt"]
 
 
 def test_a_plain_keyboard_interrupt_resumes_from_the_last_checkpoint(tmp_path):
@@ -145,7 +149,7 @@ def test_a_plain_keyboard_interrupt_resumes_from_the_last_checkpoint(tmp_path):
     assert ckpt.n_records < n_before  # the records after it are written again
     Simulation.resume(out).run()
     assert ks.compare_runs(ref, out) == []
-    _, messages = _events(out)
+    _, messages = ks.events(out)
     d = n_before - ckpt.n_records
     assert any(f"the {d} record{'s' if d != 1 else ''} and" in m for m in messages)
 
@@ -160,7 +164,7 @@ def test_resume_twice_and_resume_a_resumed_run(tmp_path):
         sim.run()
     Simulation.resume(out).run()
     assert ks.compare_runs(ref, out) == []
-    assert _events(out)[0].count(5) == 2
+    assert ks.events(out)[0].count(5) == 2
 
 
 def test_resume_without_a_checkpoint_starts_again(tmp_path):
@@ -170,7 +174,7 @@ def test_resume_without_a_checkpoint_starts_again(tmp_path):
     checkpoint_path(out).unlink()
     Simulation.resume(out).run()
     assert ks.compare_runs(ref, out) == []
-    kinds, messages = _events(out)
+    kinds, messages = ks.events(out)
     assert kinds[:2] == [0, 5] and "without a checkpoint" in messages[1]
 
 
@@ -399,7 +403,7 @@ def test_a_write_that_fails_is_reported_and_recovered(tmp_path, growing_referenc
     assert "sim-run --resume" in err[1]
     res = _resume_to_end(out)
     assert ks.compare_runs(growing_reference, out) == []
-    _, messages = _events(out)
+    _, messages = ks.events(out)
     if Path(f"{out}.part.unreadable").exists():
         assert any("was unreadable" in m and "starts again from step 0" in m for m in messages)
 
@@ -424,7 +428,13 @@ def test_from_reruns_a_dataset_exactly(tmp_path, capsys):
     assert main(["--out", str(first), *SMALL]) == 0
     again = tmp_path / "again.nc"
     assert main(["--from", str(first), "--out", str(again), "--quiet"]) == 0
-    assert ks.compare_runs(first, again) == []
+    parent = {"parent_run_id", "parent_path"}
+    assert ks.compare_runs(first, again, ignored_attrs=ks.IGNORED_ATTRS | parent) == []
+    with netCDF4.Dataset(first) as a, netCDF4.Dataset(again) as b:
+        # a rerun from scratch names its parent, but is not a realisation of its state
+        assert b.parent_run_id == a.run_id != b.run_id
+        assert b.parent_path == str(first) and "parent_time" not in b.ncattrs()
+        assert b.scene_key == a.scene_key
     changed = tmp_path / "changed.nc"
     assert main(["--from", str(first), "--set", "beta=17", "--out", str(changed), "--quiet"]) == 0
     with netCDF4.Dataset(changed) as ds:
@@ -442,7 +452,7 @@ def test_an_unstable_run_is_not_resumed(tmp_path, capsys):
     from sim.engine import UnstableRunError
 
     scene = scene_from_dict(small_scene_data(protocol={"g": 5000.0, "settle_steps": 0,
-                                                       "steps": 3000}))
+                                                       "steps": 3000}), validate=False)
     out = tmp_path / "bad.nc"
     with pytest.raises(UnstableRunError):
         Simulation(scene, out).run()
@@ -463,5 +473,17 @@ def test_flush_events_are_neither_lost_nor_doubled(tmp_path):
     assert 100 < ckpt.n_records < 200
     Simulation.resume(out, checkpoint_every=40).run()
     assert ks.compare_runs(ref, out) == []
-    kinds, _ = _events(out)
+    kinds, _ = ks.events(out)
     assert kinds.count(4) == 2 and kinds.count(5) == 1
+
+
+def test_every_run_file_has_its_own_run_id_and_resume_keeps_it(tmp_path):
+    scene = _scene()
+    a, b = _reference(tmp_path, scene, "a.nc"), _reference(tmp_path, scene, "b.nc")
+    ids = [ks.attrs(p)["run_id"] for p in (a, b)]
+    assert ids[0] != ids[1] and all(len(i) == 32 and int(i, 16) >= 0 for i in ids)
+    assert ks.compare_runs(a, b) == []  # the same scene and seed: the same data
+    out = _interrupt(tmp_path, scene, 900)
+    run_id = ks.attrs(out)["run_id"]
+    Simulation.resume(out).run()
+    assert ks.attrs(out)["run_id"] == run_id
