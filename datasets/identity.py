@@ -40,15 +40,21 @@ NON_PHYSICAL = (
 KEY_LENGTH = 16  # hex digits of the sha256 kept: 64 bits
 
 
-def physical_scene(scene: Mapping) -> dict:
-    """The scene without its non-physical entries (`NON_PHYSICAL`), as nested dicts."""
+def without(scene: Mapping, entries) -> dict:
+    """A copy of plain scene data without `entries`: (section, key), or (name, None) for
+    a whole section or top-level entry."""
     out = {k: (dict(v) if isinstance(v, Mapping) else v) for k, v in scene.items()}
-    for section, key in NON_PHYSICAL:
+    for section, key in entries:
         if key is None:
             out.pop(section, None)
         elif isinstance(out.get(section), dict):
             out[section].pop(key, None)
     return out
+
+
+def physical_scene(scene: Mapping) -> dict:
+    """The scene without its non-physical entries (`NON_PHYSICAL`), as nested dicts."""
+    return without(scene, NON_PHYSICAL)
 
 
 def _digest(value) -> str:
@@ -61,6 +67,13 @@ def scene_key(scene: Mapping | str) -> str:
     if isinstance(scene, str):
         scene = json.loads(scene)
     return _digest(physical_scene(scene))
+
+
+def derived_scene_key(scene: Mapping | str, parent_key: str, parent_time: float) -> str:
+    """The scene key of a run started from another run's state: its own scene's key with
+    the parent's scene key and the parent time (not the parent's path: children of piles
+    of one scene that differ only in their seed form one ensemble)."""
+    return _digest([scene_key(scene), parent_key, float(parent_time)])
 
 
 def trajectory_key(scene_key_: str, *, seed=None, parent_run_id: str = "",

@@ -262,11 +262,20 @@ def _variable_problems(da: xr.DataArray, var: schema.Var) -> list[str]:
         out.append(f"{name}: long_name missing")
     for key in ("flag_values", "flag_meanings"):
         if key in var.attrs:
-            want = var.attrs[key]
+            want = _flags(var.attrs[key])
             have = da.attrs.get(key)
-            if have is None or np.asarray(have).tolist() != np.asarray(want).tolist():
-                out.append(f"{name}: {key} {_show(have)}, expected {_show(want)}")
+            # Flags are only ever appended: a file written before a flag existed lists
+            # the leading ones (e.g. event kinds before "extend").
+            if have is None or _flags(have) != want[: len(_flags(have))] or not _flags(have):
+                out.append(f"{name}: {key} {_show(have)}, expected {_show(var.attrs[key])}")
     return out
+
+
+def _flags(value) -> list:
+    """flag_values as a list; flag_meanings (one string) as a list of words."""
+    if isinstance(value, str):
+        return value.split()
+    return np.atleast_1d(np.asarray(value)).tolist()
 
 
 def _show(value) -> str:

@@ -18,7 +18,7 @@ written by hand), the run does not settle again unless ``protocol.settle_steps``
 t = 0 and the downstream distance 0 are its start, and gravity is tilted to its beta. The
 dataset records its parent (``parent_run_id``, ``parent_path``, ``parent_time``) and has a
 scene key of its own, made from its scene's, the parent's and the parent time
-(`derived_scene_key`): runs from different piles of one settle scene form one ensemble,
+(`datasets.identity.derived_scene_key`): runs from different piles of one settle scene form one ensemble,
 runs from the same pile are one trajectory.
 
 A settle-once sweep starts each slope from its seed's pile exactly (`PileStart`): the
@@ -29,7 +29,6 @@ trajectory), with the pile recorded as provenance (``pile_run_id``, ``pile_path`
 from __future__ import annotations
 
 import copy
-import hashlib
 import json
 import math
 import os
@@ -66,28 +65,9 @@ SETTLE_FREE = (("name", None), ("protocol", "beta_deg"), ("protocol", "steps"),
 _STATE_FIELDS = ("x", "y", "vx", "vy")
 
 
-def without(scene: dict, entries) -> dict:
-    """A copy of plain scene data without `entries` ((section, key), key None: top level)."""
-    out = copy.deepcopy(scene)
-    for section, key in entries:
-        if key is None:
-            out.pop(section, None)
-        elif isinstance(out.get(section), dict):
-            out[section].pop(key, None)
-    return out
-
-
 def settle_scene(scene: dict) -> dict:
     """What settling depends on: runs with equal settle scenes settle identically."""
-    return without(scene, SETTLE_FREE)
-
-
-def derived_scene_key(scene_json: str, parent_key: str, parent_time: float) -> str:
-    """The scene key of a run started from a saved state: its own scene's key with the
-    parent's scene key and the parent time (not the parent's path: piles of one scene
-    that differ only in their seed give the same key)."""
-    text = json.dumps([identity.scene_key(scene_json), parent_key, float(parent_time)])
-    return hashlib.sha256(text.encode()).hexdigest()[:identity.KEY_LENGTH]
+    return identity.without(scene, SETTLE_FREE)
 
 
 def parse_spec(text: str) -> tuple[Path, float | None]:
@@ -220,7 +200,8 @@ def exact_reason(parent: ParentState, scene: Scene) -> str | None:
         return "its saved state is not the state at its last record"
     if scene.protocol.settle_steps:
         return "the new run settles again (protocol.settle_steps > 0)"
-    if without(ck.scene_data, EXACT_FREE) != without(json.loads(scene.to_json()), EXACT_FREE):
+    if identity.without(ck.scene_data, EXACT_FREE) != identity.without(
+            json.loads(scene.to_json()), EXACT_FREE):
         return "the new scene changes what the engine's state holds"
     changed = continuation_differences(ck.saved_by)
     if changed:
@@ -312,7 +293,7 @@ class StateStart(Start):
         parent_key = identity.run_identity(p.attrs)["scene_key"]
         attrs = {"parent_run_id": str(p.attrs.get("run_id", "")),
                  "parent_path": os.path.abspath(p.path), "parent_time": p.time,
-                 "scene_key": derived_scene_key(sc.to_json(), parent_key, p.time)}
+                 "scene_key": identity.derived_scene_key(sc.to_json(), parent_key, p.time)}
         sim.create(eng, attrs=attrs, note=f"started from {p.path} at t = {p.time:g} (record "
                                           f"{p.index}, step {p.step}): {how}")
 

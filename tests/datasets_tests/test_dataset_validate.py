@@ -12,7 +12,7 @@ import pytest
 import xarray as xr
 from runfile_factory import make_layout, write_run
 
-from datasets import validate
+from datasets import schema, validate
 from datasets.errors import SchemaError
 from datasets.validate import check, problems, safe_problems
 
@@ -147,3 +147,16 @@ def test_safe_problems_reports_crash_and_timeout(monkeypatch, run_file):
 def test_json_output(run_file, capsys):
     assert validate.main(["--json", str(run_file)]) == 0
     assert json.loads(capsys.readouterr().out) == {str(run_file): []}
+
+
+def test_event_kinds_of_older_files_are_a_leading_part(tmp_path, run_file):
+    # Event kinds are only appended: a file listing the first ones (written before the
+    # newest kind existed) is valid; other flags are not.
+    kinds = list(schema.EVENT_KINDS)
+    with netCDF4.Dataset(run_file, "a") as nc:
+        nc["event_kind"].flag_values = np.arange(len(kinds) - 1, dtype=np.int8)
+        nc["event_kind"].flag_meanings = " ".join(kinds[:-1])
+    assert problems(run_file) == []
+    with netCDF4.Dataset(run_file, "a") as nc:
+        nc["event_kind"].flag_meanings = " ".join(reversed(kinds[:-1]))
+    assert any("flag_meanings" in p for p in problems(run_file))

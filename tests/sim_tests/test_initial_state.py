@@ -15,7 +15,7 @@ from kill_stress_module import load_kill_stress
 
 from datasets import identity
 from sim.cli import main
-from sim.initial_state import derived_scene_key
+from datasets.identity import derived_scene_key
 
 ks = load_kill_stress()
 
