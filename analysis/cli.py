@@ -177,6 +177,7 @@ def _open(args) -> xr.Dataset:
         ds = open_runs(args.files, skip_bad=args.skip_bad)
     for w in caught:
         print(f"{PROG}: warning: {w.message}", file=sys.stderr)
+    ds = _without_settle_only(ds)
     print(f"{ens.n_runs(ds)} run(s), {ds.sizes.get('time', 0)} records")
     if args.by is None and args.command not in ("snapshot", "summary"):
         found = ens.groups(ens.as_runs(ds))
@@ -185,6 +186,24 @@ def _open(args) -> xr.Dataset:
                   + "; ".join(g.label for g in found) + " (--by PARAM groups them by a "
                   "parameter)")
     return ds
+
+
+def _without_settle_only(ds: xr.Dataset) -> xr.Dataset:
+    """Leave out runs with no measured step (``protocol.steps = 0``: the settled piles a
+    sweep starts its slopes from), saying so; all of them left out is an error."""
+    if "run" not in ds.dims or "protocol.steps" not in ds.coords:
+        return ds
+    settle_only = np.asarray(ds["protocol.steps"].to_numpy() == 0)
+    if not settle_only.any():
+        return ds
+    if settle_only.all():
+        raise CLIError("every run given has no measured steps (protocol.steps = 0: settled "
+                       "piles only)")
+    print(f"note: left out {int(settle_only.sum())} run(s) without measured steps "
+          f"(protocol.steps = 0, e.g. a sweep's settled piles): "
+          + ", ".join(str(p) for p in ds["path"].to_numpy()[settle_only][:3])
+          + (", ..." if settle_only.sum() > 3 else ""))
+    return ds.isel(run=np.flatnonzero(~settle_only))
 
 
 # --- outputs ----------------------------------------------------------------------------------

@@ -207,3 +207,15 @@ def test_console_script_help():
     out = subprocess.run([exe, "--help"], capture_output=True, text=True, check=True).stdout
     for cmd in ("profiles", "segregation", "flow", "fit", "snapshot", "summary"):
         assert cmd in out
+
+
+def test_settled_piles_are_left_out(capsys, tmp_path, beta_runs):
+    from analysis import synthetic
+
+    pile = synthetic.SyntheticRun(n_time=1, t_end=0.0, seed=99, run_id="pile")
+    pile_path = pile.write(tmp_path / "pile_s99.nc")
+    rc, out, _ = run_cli(capsys, "flow", beta_runs[0], pile_path, "--out", tmp_path / "f.png")
+    assert rc == 0 and "left out 1 run(s) without measured steps" in out
+    assert "1 run(s)" in out
+    rc, _, err = run_cli(capsys, "flow", pile_path, "--out", tmp_path / "g.png")
+    assert rc == 2 and "no measured steps" in err
