@@ -434,7 +434,8 @@ def norotation_faster_rise(runs: xr.Dataset, by: str = "rotation") -> Claim:
         "norotation_faster_rise", "At first sight segregation is faster without rotation",
         "Fig. 7", _verdict(ok), measured,
         f"early rate: {windows.RULES['early']}; reproduced if the rate without rotation "
-        f"exceeds the rate with it, not reproduced if it is smaller ({windows.RULES['difference']})",
+        f"exceeds the rate with it, not reproduced if it is smaller "
+        f"({windows.RULES['difference']})",
         {"without": off.avg if off else None, "with": on.avg if on else None})
 
 

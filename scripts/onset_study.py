@@ -242,10 +242,12 @@ def findings(table, corr: dict, poly_note: str, split_table) -> list[str]:
                                            "the other sign)") + ".")
     lines.append(f"- Polydispersity matters: {poly_note}.")
     if split_table:
-        lines.append("- Size ratio against broken layering: "
-                     + "; ".join(f"{i.name}: onset {i.onset_text}, layering "
-                                 f"{_pm(i.at(PAPER_BETA).layering, i.at(PAPER_BETA).layering_se, 2) if i.at(PAPER_BETA) else 'n/a'}"
-                                 for i in split_table) + ".")
+        parts = []
+        for i in split_table:
+            p = i.at(PAPER_BETA)
+            lay = _pm(p.layering, p.layering_se, 2) if p else "n/a"
+            parts.append(f"{i.name}: onset {i.onset_text}, layering {lay}")
+        lines.append("- Size ratio against broken layering: " + "; ".join(parts) + ".")
     lines += ["", f"Rules: {onset.ONSET_RULE}. {onset.LAYERING_RULE}. Climb rate: slope of the "
                   f"mean large-grain height against time over the run (to 0.9 of the surface "
                   f"height); surface: steady-tail mean."]

@@ -284,7 +284,8 @@ def cost_table(cost: list[dict], analysis_s: float, total_s: float) -> list[str]
     eff = core / (workers * wall) if workers and wall else float("nan")
     return lines + [
         "", f"Sweeps: {wall:.0f} s wall ({wall / 60:.1f} min) on {workers} worker"
-            f"{'s' if workers != 1 else ''} (single-threaded processes, one a core), {core:.0f} core-seconds of runs "
+            f"{'s' if workers != 1 else ''} (single-threaded processes, one a core), "
+            f"{core:.0f} core-seconds of runs "
             f"(workers busy {eff:.0%} of the wall time); figures, claims and report: "
             f"{analysis_s:.0f} s; **total {total_s:.0f} s = {total_s / 60:.1f} min**. "
             f"Steps: settling and measured integration steps computed (a run started from a "
