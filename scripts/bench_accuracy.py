@@ -1,6 +1,8 @@
 """Run time against error: time step, damping-velocity variant and neighbour skin.
 
     python scripts/bench_accuracy.py [--quick] [--seeds 4] [--t-flow 20] [--out results/accuracy]
+    python scripts/bench_accuracy.py --set beta=28 --variants half_step --dts 1e-3 1.5e-3
+                                     # the base scene changed (any sim-run --set), two steps
 
 Three accuracy references, one cost axis.
 
@@ -173,25 +175,32 @@ def energy_drift(dt, variant, t_end):
 # ------------------------------------------------------------------------------------------
 SETTLE = 20_000
 STATE_KEYS = ("x", "y", "vx", "vy", "omega", "image_x")
+#: Changes to the base scene (--set), applied to the settling and to every flow run.
+SCENE_SET: dict = {}
+
+
+def _scene(data: dict, **kw):
+    return scene_from_dict(merge(data, SCENE_SET), **kw)
 
 
 def settled_state(seed: int) -> dict:
     # unsorted storage: the copied arrays are then in grain-id order, as flow_run expects
-    sc = scene_from_dict({"seed": seed, "protocol": {"settle_steps": SETTLE},
-                          "neighbor": {"sort_interval": 0}})
+    sc = _scene({"seed": seed, "protocol": {"settle_steps": SETTLE},
+                 "neighbor": {"sort_interval": 0}})
     eng = Engine(sc)
     eng.accumulate_profiles = False
     eng.advance(SETTLE)
-    return {k: getattr(eng.state, k).copy() for k in STATE_KEYS}
+    return {k: getattr(eng.state, k).copy() for k in STATE_KEYS
+            if getattr(eng.state, k, None) is not None}
 
 
 def flow_run(state: dict, seed: int, dt: float, variant: str, skin: float, t_flow: float):
-    sc = scene_from_dict({"seed": seed, "protocol": {"settle_steps": SETTLE, "dt": dt,
-                                                     "damping_velocity": variant},
-                          "neighbor": {"skin": skin}}, validate=False)
+    sc = _scene({"seed": seed, "protocol": {"settle_steps": SETTLE, "dt": dt,
+                                            "damping_velocity": variant},
+                 "neighbor": {"skin": skin}}, validate=False)
     eng = Engine(sc)
     s = eng.state
-    for k in STATE_KEYS:
+    for k in state:
         getattr(s, k)[:] = state[k]
     eng._rebuild()
     eng._evaluate_forces()
@@ -220,7 +229,8 @@ def flow_run(state: dict, seed: int, dt: float, variant: str, skin: float, t_flo
     return {
         "flow speed": float(vx_mean[last].mean()),
         "rise rate": float(np.polyfit(t, h_large, 1)[0]),
-        "vx_layer": prof["vx_layer"], "omega_layer": prof["omega_layer"],
+        "vx_layer": prof["vx_layer"],
+        "omega_layer": prof.get("omega_layer", np.full_like(prof["vx_layer"], np.nan)),
         "count_layer": prof["count_layer"],
         "cost": cpu / (per * n_rec * dt),
     }
@@ -284,20 +294,33 @@ def main(argv=None):
     p.add_argument("--t-flow", type=float, default=20.0)
     p.add_argument("--t-energy", type=float, default=20.0)
     p.add_argument("--out", default="results/accuracy")
+    p.add_argument("--set", dest="overrides", action="append", default=[],
+                   metavar="KEY=VALUE", help="change the base scene as sim-run --set does "
+                   "(e.g. beta=28, grains.d_small_min=0.75, contact.rotation=false)")
+    p.add_argument("--dts", type=float, nargs="+", help="time steps to compare (default: "
+                   "2.5e-4 to 2e-3)")
+    p.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS),
+                   help="damping-velocity variants (default both)")
     args = p.parse_args(argv)
     if args.quick:
         args.seeds, args.t_flow, args.t_energy = 2, 4.0, 5.0
+    from sim.sweep_cli import parse_overrides
+    from sim.sweep.spec import _nested
+
+    for key, value in parse_overrides(args.overrides).items():
+        SCENE_SET.update(merge(SCENE_SET, _nested(key, value)))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    dts = [2.5e-4, 5e-4, 7.5e-4, 1e-3, 1.5e-3, 2e-3] if not args.quick else [2.5e-4, 5e-4, 1e-3, 2e-3]
-    skins = [0.1, 0.6] if not args.quick else [0.6]
-    configs = [(v, dt, 0.3) for v in VARIANTS for dt in dts] + [("predicted", 1e-3, s)
-                                                                  for s in skins]
+    dts = args.dts or ([2.5e-4, 5e-4, 7.5e-4, 1e-3, 1.5e-3, 2e-3] if not args.quick
+                       else [2.5e-4, 5e-4, 1e-3, 2e-3])
+    skins = ([0.1, 0.6] if not args.quick else [0.6]) if args.dts is None else []
+    configs = [(v, dt, 0.3) for v in args.variants for dt in dts] + [
+        ("predicted", 1e-3, s) for s in skins if "predicted" in args.variants]
     wall0 = time.time()
 
     # 1 + 2
     td, td_ref = two_disk_errors(sorted({c[1] for c in configs}))
-    en = {(v, dt): energy_drift(dt, v, args.t_energy) for v in VARIANTS for dt in dts}
+    en = {(v, dt): energy_drift(dt, v, args.t_energy) for v in args.variants for dt in dts}
     print(f"[two-disk and energy references: {time.time() - wall0:.0f} s]", file=sys.stderr)
 
     # 3
@@ -339,6 +362,8 @@ def main(argv=None):
     ref_cost = statistics.median(x["cost"] for x in ref_runs)
 
     # tables
+    if SCENE_SET:
+        print(f"\nBase scene changed by --set: {SCENE_SET}")
     print(f"\nRun time against error ({len(seeds)} seeds, t = {args.t_flow:g} after the tilt; "
           f"reference dt = {REF_DT:g}, cost {ref_cost:.3g} s per unit time)")
     print("reference values: restitution {:.4f}, sliding velocity {:.4f}, spin {:.4f}, "
