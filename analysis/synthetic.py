@@ -33,7 +33,7 @@ import xarray as xr
 from datasets import identity, schema
 from datasets.writer import RunLayout, RunWriter
 
-BASE_DIAMETER = 2.0 / 3.0  # MODEL.md: small diameter reduced by a third
+BASE_DIAMETER = 2.0 / 3.0  # docs/model.md: small diameter reduced by a third
 DT = 1e-3
 SETTLE_STEPS = 20_000
 

@@ -1,7 +1,7 @@
 """The run-dataset contract (schema version 1.1): dimensions, variables and attributes.
 
 One table drives the writer, the validator and the reader, so the three cannot drift apart.
-Everything is in reduced units (MODEL.md): length = small-grain diameter, mass = mass of a
+Everything is in reduced units (docs/model.md): length = small-grain diameter, mass = mass of a
 unit-diameter grain, energy = LJ epsilon; CF wants ``units = "1"`` for such quantities and the
 scales are stated in the global ``comment``.
 

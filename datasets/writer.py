@@ -1,8 +1,8 @@
 """Crash-safe writer of one run file (netCDF4-python directly; xarray only reads).
 
 A run is written to ``NAME.nc.part`` and renamed to ``NAME.nc`` by `RunWriter.close`, so a
-file without the suffix is always a closed file. Measured behaviour this relies on is in
-DATA.md (crash safety): uncompressed NETCDF4 with explicit chunks keeps exactly the records
+file without the suffix is always a closed file. Measured behaviour this relies on (and
+`tests/datasets_tests/test_dataset_crash.py` checks): uncompressed NETCDF4 with explicit chunks keeps exactly the records
 up to the last `RunWriter.sync` through a SIGKILL.
 
 Also here: `truncated_copy` (a run file cut back to its first records and events, for
@@ -32,7 +32,7 @@ PROVENANCE_ATTRS = ("software_commit", "python_version", "numpy_version", "numba
 
 # Chunk length of 1-D time series and of the event log. They are a few bytes a record, so
 # a long chunk keeps HDF5's chunk index short; syncing inside a chunk is safe because the
-# file is uncompressed (DATA.md).
+# file is uncompressed (measured: records up to the last sync survive a SIGKILL).
 _SERIES_CHUNK = 1024
 _EVENT_CHUNK = 64
 
@@ -57,7 +57,7 @@ class RunLayout:
         Per-grain series to store, a subset of `schema.GRAIN_FIELDS`. Normalised to schema
         order; ``omega`` is dropped when `rotation` is false.
     chunk_records : int, default 16
-        Time-chunk length of the per-grain and profile variables. DATA.md: 16-128 records a
+        Time-chunk length of the per-grain and profile variables. Measured: 16-128 records a
         chunk keeps dask task counts low when reading, and uncompressed chunks stay readable
         after a kill whether or not a sync falls inside a chunk.
     """
@@ -712,7 +712,7 @@ def _global_attributes(attrs: dict, layout: RunLayout) -> dict:
 
 
 def _define(ds: netCDF4.Dataset, layout: RunLayout, global_attrs: dict) -> None:
-    """Define every dimension, variable and attribute before any data (DATA.md: growing
+    """Define every dimension, variable and attribute before any data (growing
     the header after data exist rewrites netCDF-3 files and fragments HDF5 ones)."""
     for dim in (schema.TIME, schema.GRAIN, schema.LAYER, schema.NV, schema.BASE, schema.EVENT):
         ds.createDimension(dim, layout.size(dim))

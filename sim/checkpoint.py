@@ -5,8 +5,8 @@ array of the engine (`sim.engine.Engine.checkpoint_state`) and of the simulation
 JSON entry ``__meta__`` with the scalars (step, the random generator's state, counters),
 the scene, the software and machine that wrote it, and the number of records and events
 the dataset held when it was taken. It is written as ``NAME.nc.ckpt.tmp``, fsynced and
-renamed over the old one (DATA.md: a SIGKILL at any moment leaves the old or the new
-checkpoint, never a mixture), right after the dataset was synced, so the two always agree:
+renamed over the old one (a rename is atomic: a SIGKILL at any moment leaves the old or
+the new checkpoint, never a mixture), right after the dataset was synced, so the two always agree:
 records written after it are dropped and written again, bit for bit the same, when the run
 is resumed (`sim.resume`). A completed run keeps its last checkpoint, taken after its last
 record: its final state, from which ``--extend`` continues it bit for bit.

@@ -1,6 +1,6 @@
 """The protocol (settle, tilt, measure) of one run and its checkpoints.
 
-Order of one run (MODEL.md, Protocol):
+Order of one run (docs/model.md, Protocol):
   1. start: place the grains (chute horizontal) and create ``OUT.part`` with the static
      variables (`FreshStart`); or continue a stopped run (`sim.resume`); or take the grains
      from a saved state (`sim.initial_state`);

@@ -37,7 +37,7 @@ class State:
 
     @property
     def mass(self) -> np.ndarray:
-        """Masses of the mobile grains: m = d**2 (same density, 2D; MODEL.md)."""
+        """Masses of the mobile grains: m = d**2 (same density, 2D; docs/model.md)."""
         d = 2 * self.radius[: self.n_mobile]
         return d * d
 

@@ -128,7 +128,7 @@ def _literal_integration(disks, t_end, **kw):
     (dict(mu=0.5, gamma_n=0.0, gamma_s=100.0), 0.5, 0.01, 0.0),
 ])
 def test_event_modes_match_literal_formula(params, b, gap, omega1):
-    """The frozen-mode/event machinery integrates exactly MODEL.md's min()/sgn() law."""
+    """The frozen-mode/event machinery integrates exactly docs/model.md's min()/sgn() law."""
     disks = two_disks(1.0, 2.0, speed=2.0, b=b, gap=gap, omega1=omega1)
     lit = _literal_integration(disks, 0.6, **params)
     r = simulate(disks, 0.6, **params)

@@ -1,8 +1,8 @@
-"""High-precision reference for MODEL.md's contact law: a few free disks in the plane.
+"""High-precision reference for docs/model.md's contact law: a few free disks in the plane.
 
 Independent of `sim` (numpy, scipy and math only).  The state of each disk is
-(x, y, vx, vy, omega); omega is counter-clockwise positive.  MODEL.md, "Contact forces on grain i
-from grain j", while r_ij < (d_i + d_j) / 2:
+(x, y, vx, vy, omega); omega is counter-clockwise positive.  docs/model.md, "Contact forces" (on grain i
+from grain j), while r_ij < (d_i + d_j) / 2:
 
 * repulsion      f_r = 48 / r * ((s_ij / r)**12 - 0.5 * (s_ij / r)**6)          along rhat
 * normal damping f_n = -gamma_n * (v_ij . rhat)                                  along rhat
@@ -140,7 +140,7 @@ def _pair_terms(i, j, X, Y, VX, VY, W, sig, gamma_n):
 
 def pair_force(xi, yi, vxi, vyi, wi, di, xj, yj, vxj, vyj, wj, dj, *, mu=0.5, gamma_n=100.0,
                gamma_s=100.0, rotation=True):
-    """Force (fx, fy) on i from j and the torques (tau_i, tau_j), straight from MODEL.md.
+    """Force (fx, fy) on i from j and the torques (tau_i, tau_j), straight from docs/model.md.
 
     Returns zeros when the disks do not touch (r >= (d_i + d_j) / 2).  This is the plain
     formula with `min()` and `sgn()`; the integrator uses the same law with frozen modes.

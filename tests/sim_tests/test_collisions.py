@@ -283,7 +283,7 @@ def test_oblique_collision_spins_in_the_sense_of_the_friction():
 
     The friction on disk 1 acts at its upper right and points back (-x, up): it spins disk 1
     counter-clockwise (omega > 0); disk 2 is dragged +x at its lower left: also counter-
-    clockwise. (MODEL.md: tau_i and tau_j have the same sign.)
+    clockwise. (docs/model.md: tau_i and tau_j have the same sign.)
     """
     disks = two_disks(1.0, 2.0, speed=2.0, b=0.5, gap=HEAD_ON_GAP)
     got = sim_arrays(run_sim(disks, 1.0, dt=5e-5, gamma_n=10.0, **FRICTION))
@@ -293,7 +293,7 @@ def test_oblique_collision_spins_in_the_sense_of_the_friction():
 
 
 # ------------------------------------------------------------------------------------------
-# a disk sliding on the base: it must start rolling (MODEL.md, the sign of v_s)
+# a disk sliding on the base: it must start rolling (docs/model.md, the sign of v_s)
 # ------------------------------------------------------------------------------------------
 def test_disk_sliding_on_base_spins_up_in_rolling_sense():
     dt, speed = 1e-4, 2.0
