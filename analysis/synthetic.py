@@ -6,8 +6,11 @@ A `SyntheticRun` describes a run whose observables follow closed forms (no dynam
   ``x(t) = U (t - tau (1 - exp(-t / tau)))``;
 - mean large-grain height ``H(t) = min(h0 + alpha sqrt(x(t)), h_top)`` (the sqrt law), or
   ``min(h0 + rise_rate t, h_top)`` when `rise_rate` is set (a steady climb, paper Fig. 11);
-- layer profiles ``vx_layer = shear_rate * z`` and ``omega_layer = spin`` below the surface,
-  empty layers (count 0, NaN values) above it;
+- layer profiles ``vx_layer = shear_rate * z`` (or, with `shear_length` set, the shear rate
+  falling with height: ``shear_rate * l (1 - exp(-z / l))``) and ``omega_layer = spin``
+  (times ``1 + spin_base_peak exp(-z / 2) + spin_surface_peak exp(-(surface - z) / 2)``:
+  peaks at the base and at the surface) below the surface, empty layers (count 0, NaN
+  values) above it;
 - optional Gaussian noise of standard deviation `noise` on heights, speed and profiles.
 
 Per-grain series (``grain_fields``) are illustrative only: grains sit on a lattice and drift
@@ -27,12 +30,18 @@ from dataclasses import asdict, dataclass, field, replace
 import numpy as np
 import xarray as xr
 
-from datasets import schema
+from datasets import identity, schema
 from datasets.writer import RunLayout, RunWriter
 
-BASE_DIAMETER = 2.0 / 3.0  # MODEL.md: small diameter reduced by a third
+BASE_DIAMETER = 2.0 / 3.0  # docs/model.md: small diameter reduced by a third
 DT = 1e-3
 SETTLE_STEPS = 20_000
+
+
+# Fields of SyntheticRun that plant the observables (the "physics" of a synthetic run).
+_PLANTED = ("surface", "shear_rate", "spin", "speed", "spinup_time", "alpha", "h0", "h_top",
+            "rise_rate", "noise", "n_layer", "shear_length", "spin_base_peak",
+            "spin_surface_peak", "layering")
 
 
 @dataclass(frozen=True)
@@ -48,7 +57,8 @@ class SyntheticRun:
         Small diameters are uniform in [d_small_min, 1] (1: monodisperse; paper Fig. 10
         uses 0.75).
     run_id : str, optional
-        Defaults to ``"synthetic-b<beta>-D<d_large>-s<seed>"``.
+        Defaults to ``"synthetic-b<beta>-D<d_large>-s<seed>-<first digits of the scene
+        key>"``.
     chute_length : float
         Period of the chute in x.
     n_time : int
@@ -61,6 +71,13 @@ class SyntheticRun:
         Surface height (constant).
     shear_rate, spin : float
         Planted profile slope d vx / d z and constant angular velocity.
+    shear_length : float, optional
+        Height over which the shear rate falls (None: a constant shear rate).
+    spin_base_peak, spin_surface_peak : float
+        Relative size of the spin peaks at the base and at the surface (0: none).
+    layering : float
+        Relative amplitude of a density modulation with the row spacing of a hexagonal
+        pile, sqrt(3)/2, in ``area_fraction_layer`` (0: uniform).
     speed, spinup_time : float
         Final flow speed U and its spin-up time tau.
     alpha, h0, h_top : float
@@ -92,6 +109,10 @@ class SyntheticRun:
     surface: float = 30.0
     shear_rate: float = 0.1
     spin: float = -0.05
+    shear_length: float | None = None
+    spin_base_peak: float = 0.0
+    spin_surface_peak: float = 0.0
+    layering: float = 0.0
     speed: float = 3.0
     spinup_time: float = 10.0
     alpha: float = 0.5
@@ -138,6 +159,19 @@ class SyntheticRun:
             h = self.h0 + self.alpha * np.sqrt(self.distance(t))
         return np.minimum(h, self.top)
 
+    def vx_profile(self, z):
+        """Planted layer-averaged flow speed at heights `z` (noise-free)."""
+        z = np.asarray(z, dtype=float)
+        if self.shear_length is None:
+            return self.shear_rate * z
+        return self.shear_rate * self.shear_length * (1.0 - np.exp(-z / self.shear_length))
+
+    def spin_profile(self, z):
+        """Planted layer-averaged angular velocity at heights `z` (noise-free)."""
+        z = np.asarray(z, dtype=float)
+        return self.spin * (1.0 + self.spin_base_peak * np.exp(-z / 2.0)
+                            + self.spin_surface_peak * np.exp(-(self.surface - z) / 2.0))
+
     def min_height(self, t):
         """Minimum large-grain height: trails H(t) by a gap that closes at the top."""
         h = self.mean_height(t)
@@ -173,11 +207,38 @@ class SyntheticRun:
                          rotation=self.rotation, grain_fields=tuple(self.grain_fields),
                          chunk_records=self.chunk_records)
 
+    def scene(self) -> dict:
+        """The run's scene in the simulator's layout (sections of parameters), with the
+        planted answers in a ``synthetic`` section: what `datasets.identity.scene_key`
+        hashes, so that runs differing only in `seed` form one ensemble."""
+        interval = max(1, round(self.t_end / max(self.n_time - 1, 1) / DT))
+        planted = {k: v for k, v in asdict(self).items() if k in _PLANTED}
+        return {
+            "name": "synthetic",
+            "seed": int(self.seed),
+            "grains": {"n_small": int(self.n_small), "n_large": int(self.n_large),
+                       "d_small": 1.0, "d_large": float(self.d_large),
+                       "d_small_min": float(self.d_small_min)},
+            "contact": {"mu": 0.5, "gamma_n": 100.0,
+                        "gamma_s": 100.0 if self.rotation else 0.0,
+                        "rotation": bool(self.rotation)},
+            "chute": {"length": float(self.chute_length), "base_diameter": BASE_DIAMETER},
+            "protocol": {"beta_deg": float(self.beta_deg), "g": 10.0, "dt": DT,
+                         "settle_steps": SETTLE_STEPS,
+                         "steps": int(round(self.t_end / DT))},
+            "output": {"interval": int(interval), "layer_width": float(self.layer_width),
+                       "grain_fields": list(self.grain_fields),
+                       "chunk_records": int(self.chunk_records)},
+            "synthetic": planted,
+        }
+
     def attrs(self) -> dict:
         """Global attributes for `RunWriter.create` (param_* as the simulator names them)."""
-        run_id = self.run_id or f"synthetic-b{self.beta_deg:g}-D{self.d_large:g}-s{self.seed}"
+        scene = self.scene()
+        key = identity.scene_key(scene)
+        run_id = self.run_id or (f"synthetic-b{self.beta_deg:g}-D{self.d_large:g}-"
+                                 f"s{self.seed}-{key[:6]}")
         n_base = self.base_x.size
-        scene = {k: v for k, v in asdict(self).items() if k != "extra_attrs"}
         attrs = {
             "run_id": run_id,
             "seed": int(self.seed),
@@ -191,16 +252,10 @@ class SyntheticRun:
             "base_spacing": self.chute_length / n_base,
             "rotation": bool(self.rotation),
             "title": "synthetic chute-flow run with planted answers",
-            "param_protocol_beta_deg": float(self.beta_deg),
-            "param_grains_d_large": float(self.d_large),
-            "param_grains_d_small_min": float(self.d_small_min),
-            "param_grains_n_small": int(self.n_small),
-            "param_grains_n_large": int(self.n_large),
-            "param_contact_mu": 0.5,
-            "param_contact_gamma_n": 100.0,
-            "param_contact_gamma_s": 100.0 if self.rotation else 0.0,
-            "param_protocol_g": 10.0,
         }
+        for path, value in identity.flat_scene(scene).items():
+            if path not in ("name", "seed"):
+                attrs[schema.PARAM_PREFIX + path.replace(".", "_", 1)] = value
         attrs.update(self.extra_attrs)
         return attrs
 
@@ -258,16 +313,18 @@ class SyntheticRun:
                 "max_overlap": 0.01,
                 "neighbor_rebuilds": 5,
                 "profile_steps": profile_steps if t > 0 else 0,
-                "vx_layer": np.where(filled, self.shear_rate * z + noise(z.shape), np.nan),
+                "vx_layer": np.where(filled, self.vx_profile(z) + noise(z.shape), np.nan),
                 "count_layer": np.where(filled, self.n_grain / n_filled, 0.0),
                 "count_large_layer": np.where(
                     (z - self.layer_width / 2 <= h) & (h < z + self.layer_width / 2),
                     float(self.n_large), 0.0),
-                "area_fraction_layer": np.where(filled, 0.8, 0.0),
+                "area_fraction_layer": np.where(filled, 0.8 * (1.0 + self.layering * np.cos(
+                    2.0 * np.pi * z / (np.sqrt(3.0) / 2.0))), 0.0),
             }
             if self.rotation:
                 rec["rotational_energy"] = 0.01 * self.n_grain
-                rec["omega_layer"] = np.where(filled, self.spin + noise(z.shape), np.nan)
+                rec["omega_layer"] = np.where(filled, self.spin_profile(z) + noise(z.shape),
+                                              np.nan)
             y = y0.copy()
             y[large] = h + offsets * (h - hmin)
             vx = v * y / ybar

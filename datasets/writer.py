@@ -1,8 +1,8 @@
 """Crash-safe writer of one run file (netCDF4-python directly; xarray only reads).
 
 A run is written to ``NAME.nc.part`` and renamed to ``NAME.nc`` by `RunWriter.close`, so a
-file without the suffix is always a closed file. Measured behaviour this relies on is in
-DATA.md (crash safety): uncompressed NETCDF4 with explicit chunks keeps exactly the records
+file without the suffix is always a closed file. Measured behaviour this relies on (and
+`tests/datasets_tests/test_dataset_crash.py` checks): uncompressed NETCDF4 with explicit chunks keeps exactly the records
 up to the last `RunWriter.sync` through a SIGKILL.
 
 Also here: `truncated_copy` (a run file cut back to its first records and events, for
@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import netCDF4
 import numpy as np
 
-from datasets import cf, schema
+from datasets import cf, identity, schema
 from datasets.fileio import fsync_dir
 
 PART_SUFFIX = ".part"
@@ -32,7 +32,7 @@ PROVENANCE_ATTRS = ("software_commit", "python_version", "numpy_version", "numba
 
 # Chunk length of 1-D time series and of the event log. They are a few bytes a record, so
 # a long chunk keeps HDF5's chunk index short; syncing inside a chunk is safe because the
-# file is uncompressed (DATA.md).
+# file is uncompressed (measured: records up to the last sync survive a SIGKILL).
 _SERIES_CHUNK = 1024
 _EVENT_CHUNK = 64
 
@@ -57,7 +57,7 @@ class RunLayout:
         Per-grain series to store, a subset of `schema.GRAIN_FIELDS`. Normalised to schema
         order; ``omega`` is dropped when `rotation` is false.
     chunk_records : int, default 16
-        Time-chunk length of the per-grain and profile variables. DATA.md: 16-128 records a
+        Time-chunk length of the per-grain and profile variables. Measured: 16-128 records a
         chunk keeps dask task counts low when reading, and uncompressed chunks stay readable
         after a kill whether or not a sync falls inside a chunk.
     """
@@ -362,7 +362,7 @@ class RunWriter:
         self._ds["event_time"][i] = float(time)
         self._ds["event_step"][i] = int(step)
         self._ds["event_kind"][i] = schema.EVENT_KINDS[kind]
-        self._ds["event_message"][i] = str(message)
+        _write_message(self._ds["event_message"], i, str(message))
 
     def sync(self) -> None:
         """Flush everything written so far to disk (survives a crash of this process)."""
@@ -506,6 +506,11 @@ def _copy_prefix(source: pathlib.Path, tmp: pathlib.Path, n_records: int, n_even
                              f"fewer than the {n_records} and {n_events} asked for")
         layout = _layout_of(src)
         attrs = {k: src.getncattr(k) for k in src.ncattrs()}
+        # The copy is written in this version of the schema (a run begun by older
+        # software and resumed by this one): fixed-length event messages, a scene_key.
+        attrs["schema_version"] = schema.SCHEMA_VERSION
+        if "scene_key" not in attrs and isinstance(attrs.get("scene_json"), str):
+            attrs["scene_key"] = identity.scene_key(attrs["scene_json"])
         dst = netCDF4.Dataset(tmp, mode="w", format="NETCDF4")
         try:
             _define(dst, layout, attrs)
@@ -526,7 +531,7 @@ def _copy_prefix(source: pathlib.Path, tmp: pathlib.Path, n_records: int, n_even
                         dst[var.name][:] = src[var.name][:]
                 elif var.dtype == "str":
                     for i in range(rows):
-                        dst[var.name][i] = src[var.name][i]
+                        _write_message(dst[var.name], i, str(src[var.name][i]))
                 elif rows:
                     dst[var.name][:rows] = src[var.name][:rows]
             dst.sync()
@@ -632,6 +637,16 @@ def _did_you_mean(names, allowed) -> str:
     return f" (did you mean {', '.join(hints)}?)" if hints else ""
 
 
+def _write_message(var: netCDF4.Variable, i: int, message: str) -> None:
+    """Store one event message: fixed-length UTF-8 text (1.1), or a variable-length string
+    in a file begun by older software (1.0) and reopened to resume it."""
+    if var.dtype is str:
+        var[i] = message
+    else:
+        var[i] = np.array([schema.fit_event_message(message)],
+                          dtype=f"U{schema.EVENT_MESSAGE_BYTES}")
+
+
 def _as_array(name: str, value, shape: tuple, dtype) -> np.ndarray:
     """`value` as an array of `shape` and `dtype`; refuses floats for integer variables."""
     arr = np.asarray(value)
@@ -656,6 +671,11 @@ def _global_attributes(attrs: dict, layout: RunLayout) -> dict:
         problems.append(f"rotation = {attrs['rotation']!r} contradicts layout.rotation = "
                         f"{layout.rotation}")
     attrs.setdefault("rotation", layout.rotation)
+    if "scene_key" not in attrs and isinstance(attrs.get("scene_json"), str):
+        try:
+            attrs["scene_key"] = identity.scene_key(attrs["scene_json"])
+        except ValueError:
+            problems.append("scene_json is not valid JSON")
     defaults = cf.global_defaults()
     allowed = (set(schema.REQUIRED_ATTRS) | set(schema.OPTIONAL_ATTRS) | set(PROVENANCE_ATTRS)
                | set(defaults))
@@ -692,12 +712,20 @@ def _global_attributes(attrs: dict, layout: RunLayout) -> dict:
 
 
 def _define(ds: netCDF4.Dataset, layout: RunLayout, global_attrs: dict) -> None:
-    """Define every dimension, variable and attribute before any data (DATA.md: growing
+    """Define every dimension, variable and attribute before any data (growing
     the header after data exist rewrites netCDF-3 files and fragments HDF5 ones)."""
     for dim in (schema.TIME, schema.GRAIN, schema.LAYER, schema.NV, schema.BASE, schema.EVENT):
         ds.createDimension(dim, layout.size(dim))
+    ds.createDimension(schema.EVENT_CHARS, schema.EVENT_MESSAGE_BYTES)
     for var in layout.variables:
-        dtype = str if var.dtype == "str" else np.dtype(var.dtype)
+        if var.dtype == "str":
+            # Fixed-length UTF-8 text (schema 1.1; see datasets.schema): readers decode it
+            # to strings by the _Encoding attribute.
+            v = ds.createVariable(var.name, "S1", (*var.dims, schema.EVENT_CHARS), zlib=False,
+                                  chunksizes=(_EVENT_CHUNK, schema.EVENT_MESSAGE_BYTES))
+            v.setncatts({**cf.variable_attributes(var), "_Encoding": "utf-8"})
+            continue
+        dtype = np.dtype(var.dtype)
         kwargs: dict = {}
         if var.dims and var.dims[0] == schema.TIME:
             per_record = [layout.size(d) for d in var.dims[1:]]
@@ -708,7 +736,7 @@ def _define(ds: netCDF4.Dataset, layout: RunLayout, global_attrs: dict) -> None:
         if var.role == schema.COORD:
             # CF: coordinates may not have missing values, so no _FillValue on them.
             kwargs["fill_value"] = False
-        elif dtype is not str and dtype.kind == "f":
+        elif dtype.kind == "f":
             # Unwritten entries (e.g. a profile that has no sample yet) read back as NaN.
             kwargs["fill_value"] = np.nan
         v = ds.createVariable(var.name, dtype, var.dims, zlib=False, **kwargs)

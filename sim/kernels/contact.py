@@ -1,14 +1,16 @@
 """The contact laws, and the calls through which the force loop uses whichever law a scene
 has: a law is chosen by the type of its parameter namedtuple, at compile time.
 
-A law lives in one module (`sim.kernels.contact_lj` is the LJ law of MODEL.md) that gives,
+A law lives in one module (`sim.kernels.contact_lj` is the LJ law of docs/model.md) that
+gives,
 for each variant (with or without the transverse force): its parameter namedtuple, a
 ``VARIANTS`` entry with ``rotates`` (does it apply torques), ``n_out`` (rows of force terms
 a pair leaves in the block buffer), ``block`` (the law over a block of pairs), ``add_i``,
 ``add_j`` (add a pair's terms to its grains); and, for the whole law, ``N_CONSTANTS`` and
 ``pair_constants`` (what the pair-list build stores per pair), ``parameters`` (from the
-scene's [contact] section) and ``contact_stiffness`` (for the dt limit). Adding a law is that
-module, its line in ``LAWS`` below, and its scene key in `sim.config`.
+scene's [contact] section) and ``repulsion``, ``stiffness``, ``contact_stiffness`` (plain
+Python, for the dt check in `sim.stability`). Adding a law is that module, its line in
+``LAWS`` below, and its scene key in `sim.config`.
 """
 
 from numba.extending import overload
@@ -104,3 +106,13 @@ def n_constants(name):
 
 def contact_stiffness(name, d_i, d_j):
     return LAWS[name].contact_stiffness(d_i, d_j)
+
+
+def repulsion(name, s, rc):
+    """Law ``name``'s repulsive force at distance s * rc (contact distance rc)."""
+    return LAWS[name].repulsion(s, rc)
+
+
+def stiffness(name, s, rc):
+    """Law ``name``'s -dF/dr at distance s * rc."""
+    return LAWS[name].stiffness(s, rc)

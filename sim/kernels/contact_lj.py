@@ -1,4 +1,5 @@
-"""The contact law of MODEL.md, in one place: LJ repulsion, normal damping, transverse force.
+"""The contact law of docs/model.md, in one place: LJ repulsion, normal damping,
+transverse force.
 
 Everything the rest of the code needs from a contact law lives here (`sim.kernels.contact`
 lists the laws):
@@ -10,10 +11,11 @@ lists the laws):
 - the block pass: the law over a block of listed pairs, vectorised (`sim.kernels._jit.simd`),
   writing each pair's force terms into rows of a block buffer, and how those terms are
   added to the pair's two grains (`add_i`, `add_j`);
-- the contact stiffness behind the stability limit on dt (`contact_stiffness`, used by
-  `sim.config.stability_dt_limit`).
+- the force and stiffness behind the stability limit on dt (`repulsion`, `stiffness`,
+  `contact_stiffness`, used by `sim.stability`).
 
-Sign conventions (MODEL.md): r_ij = r_i - r_j, rhat = r_ij / r, shat = (-rhat_y, rhat_x),
+Sign conventions (docs/model.md): r_ij = r_i - r_j, rhat = r_ij / r,
+shat = (-rhat_y, rhat_x),
 angular velocity counter-clockwise positive, contact point a_i = r sigma_i/(sigma_i+sigma_j)
 from centre i. The arithmetic is that of the first scalar force loops, operation for
 operation (the same FMA contractions included), so trajectories are bit-identical to them.
@@ -37,9 +39,21 @@ SIGMA_PER_RADIUS = 2.0 * 2.0 ** (-1.0 / 6.0)  # sigma = 2**(-1/6) d = 2**(5/6) R
 N_CONSTANTS = 1  # per pair: sigma_ij**2
 
 
+def repulsion(s: float, rc: float) -> float:
+    """The repulsive force at distance s * rc between two disks of contact distance rc (the
+    potential is cut where it vanishes, at rc = 2**(1/6) sigma; epsilon = 1), in Python
+    for the dt check (`sim.stability`)."""
+    return 12.0 / rc * (s ** -13 - s ** -7)
+
+
+def stiffness(s: float, rc: float) -> float:
+    """-dF/dr at s * rc: 72 / rc**2 at contact, ~50x that at a third of rc."""
+    return (156.0 * s ** -14 - 84.0 * s ** -8) / rc ** 2
+
+
 def contact_stiffness(d_i: float, d_j: float) -> float:
-    """dF/dr of the LJ repulsion at contact, r = r_c = (d_i + d_j) / 2: 72 / r_c**2."""
-    return 72.0 / ((d_i + d_j) / 2) ** 2
+    """The stiffness at contact, r = r_c = (d_i + d_j) / 2: 72 / r_c**2."""
+    return stiffness(1.0, (d_i + d_j) / 2)
 
 
 @inline
@@ -77,7 +91,7 @@ def frictional_pair(law, dx, dy, r2, dvx, dvy, w_i, w_j, sig2, frac):
     nx = dx * inv_r
     ny = dy * inv_r
     f_normal = repulsion_over_r(inv_r * inv_r, sig2) * r - law.gamma_n * (dvx * nx + dvy * ny)
-    # contact point a_i = r sigma_i / (sigma_i + sigma_j) from centre i (MODEL.md)
+    # contact point a_i = r sigma_i / (sigma_i + sigma_j) from centre i (docs/model.md)
     a_i = frac * r
     a_j = r - a_i
     v_s = -dvx * ny + dvy * nx - (a_i * w_i + a_j * w_j)
