@@ -79,6 +79,8 @@ def simd_check(engines: dict[bool, Engine]) -> bool:
         ok &= vector
         print(f"  {name:13s} " + ", ".join(f"{op} {ops[op]}" for op in ops)
               + f"  -> {'vectorised' if vector else 'SCALAR'}")
+    print("  (the frictionless law runs its scalar loop on blocks no two threads share: its "
+          "few flops a pair do not pay for the block buffer)")
     return ok
 
 

@@ -6,7 +6,8 @@ gives,
 for each variant (with or without the transverse force): its parameter namedtuple, a
 ``VARIANTS`` entry with ``rotates`` (does it apply torques), ``n_out`` (rows of force terms
 a pair leaves in the block buffer), ``block`` (the law over a block of pairs), ``add_i``,
-``add_j`` (add a pair's terms to its grains); and, for the whole law, ``N_CONSTANTS`` and
+``add_j`` (add a pair's terms to its grains), ``scalar`` (None, or a plain loop over pairs
+that adds to the grains directly, for a law too cheap to gain from the block pass); and, for the whole law, ``N_CONSTANTS`` and
 ``pair_constants`` (what the pair-list build stores per pair), ``parameters`` (from the
 scene's [contact] section) and ``repulsion``, ``stiffness``, ``contact_stiffness`` (plain
 Python, for the dt check in `sim.stability`). Adding a law is that module, its line in
@@ -44,6 +45,16 @@ def rotates(law):
     """Whether the law applies torques (compile-time constant)."""
 
 
+def has_scalar(law):
+    """Whether the variant has a scalar pair loop (``scalar``) that beats its block pass
+    (compile-time constant)."""
+
+
+def scalar(law, g, pairs, b0, m, deep2):
+    """The law over pairs b0 <= k < b0 + m, added to the grains at once; the last deep pair
+    or -1. Same bits as `block` followed by `add_i`, `add_j`."""
+
+
 def pair_constants(law, r_i, r_j):
     """The law's per-pair constants for radii r_i, r_j (a tuple of N_CONSTANTS floats)."""
 
@@ -76,6 +87,20 @@ def _add_j(law, g, src, t, stride, j):
 def _rotates(law):
     value = law_module(law)[1].rotates
     return lambda law: value
+
+
+@overload(has_scalar, inline="always")
+def _has_scalar(law):
+    value = law_module(law)[1].scalar is not None
+    return lambda law: value
+
+
+@overload(scalar, inline="always")
+def _scalar(law, g, pairs, b0, m, deep2):
+    fn = law_module(law)[1].scalar
+    if fn is None:  # typed but never taken (has_scalar is False)
+        return lambda law, g, pairs, b0, m, deep2: -1
+    return lambda law, g, pairs, b0, m, deep2: fn(law, g, pairs, b0, m, deep2)
 
 
 @overload(n_out, inline="always")

@@ -189,10 +189,42 @@ def frictionless_add_j(g, src, t, stride, j):
     g.fy[j] -= src[GY * stride + t]
 
 
+@inline
+def frictionless_scalar(law, g, pairs, b0, m, deep2):
+    """The frictionless law as one scalar loop over pairs b0 <= k < b0 + m, adding to the
+    grains at once and skipping pairs out of contact. Its few flops per pair do not pay for
+    the block buffer's extra stores and loads (measured in scripts/bench_step.py), so blocks
+    without a pair shared by two threads take this loop; same bits as the block pass."""
+    deep = -1
+    sig2 = pairs.c[0]
+    for t in range(m):
+        k = b0 + np.uint64(t)
+        i = pairs.i[k]
+        j = pairs.j[k]
+        dx = g.x[i] - g.x[j] + pairs.shift[k]
+        dy = g.y[i] - g.y[j]
+        r2 = dx * dx + dy * dy
+        rc2 = pairs.rc2[k]
+        if r2 < rc2:
+            f = frictionless_pair(law, dx, dy, r2, g.vdx[i] - g.vdx[j],
+                                  g.vdy[i] - g.vdy[j], sig2[k])
+            # each product feeds two sums, so it is rounded once, as in the block buffer
+            gx = f * dx
+            gy = f * dy
+            g.fx[i] += gx
+            g.fy[i] += gy
+            g.fx[j] -= gx
+            g.fy[j] -= gy
+            if r2 < deep2 * rc2:
+                deep = np.int64(k)
+    return deep
+
+
 FRICTIONAL = SimpleNamespace(rotates=True, n_out=5, block=frictional_block,
-                             add_i=frictional_add_i, add_j=frictional_add_j)
+                             add_i=frictional_add_i, add_j=frictional_add_j, scalar=None)
 FRICTIONLESS = SimpleNamespace(rotates=False, n_out=2, block=frictionless_block,
-                               add_i=frictionless_add_i, add_j=frictionless_add_j)
+                               add_i=frictionless_add_i, add_j=frictionless_add_j,
+                               scalar=frictionless_scalar)
 VARIANTS = {LJFrictional: FRICTIONAL, LJFrictionless: FRICTIONLESS}
 
 

@@ -7,7 +7,9 @@ attribute (`sim.kernels._jit.simd`) LLVM vectorises it, 4 pairs a vector on AVX2
 vsqrtpd / vdivpd: `scripts/bench_step.py` checks the assembly). A scalar loop then adds the
 terms to the grains. The law arithmetic and the order of the additions are those of a plain
 scalar loop over the pairs, so the forces are bit-identical to it. The buffer (a few KB)
-stays in the L1 cache, at any chute size.
+stays in the L1 cache, at any chute size. A law whose arithmetic is too short to pay for
+the buffer's stores and loads (the frictionless one) has a scalar loop instead, taken by
+every block that holds no pair shared by two threads, with the same bits.
 
 What a pair needs besides the positions and velocities is computed once per neighbour build
 (`sim.kernels.neighbors.build_pairs`): the periodic shift of its x separation, (R_i + R_j)**2,
@@ -69,14 +71,19 @@ def pair_forces(law, g, pairs, split, part, k0, k1, deep2, buf, slot):
     """Add the forces of pairs k0 <= k < k1, which are part ``part`` of the list (deferring
     the flagged grains' terms from slot on); returns the last pair closer than
     sqrt(deep2) r_c, or -1. A block with no flagged pair (split.block_flags, set by
-    `sim.kernels.parallel.classify`: all blocks on one thread) takes the plain loop."""
+    `sim.kernels.parallel.classify`: all blocks on one thread) takes the plain loop, or the
+    law's scalar loop where it has one."""
     deep = -1
     first = k0 // BLOCK + part
     for b0 in range(k0, k1, BLOCK):
         m = min(BLOCK, k1 - b0)
         ub0 = np.uint64(b0)
+        flagged = split.block_flags[first + (b0 - k0) // BLOCK]
+        if contact.has_scalar(law) and not flagged:
+            deep = max(deep, contact.scalar(law, g, pairs, ub0, m, deep2))
+            continue
         deep = max(deep, contact.block(law, g, pairs, ub0, m, deep2, buf))
-        if split.block_flags[first + (b0 - k0) // BLOCK]:
+        if flagged:
             slot = add_block_flagged(law, g, pairs, split.flags, ub0, m, buf, split.defer, slot)
         else:
             add_block(law, g, pairs, ub0, m, buf)

@@ -13,8 +13,8 @@ from sim_scenes import small_scene_data
 
 from sim.config import scene_from_dict
 from sim.engine import Engine
-from sim.kernels import _jit, contact_lj
-from sim.kernels.forces import pair_forces
+from sim.kernels import _jit, contact, contact_lj
+from sim.kernels.forces import add_block, pair_forces
 from sim.kernels.layout import BLOCK
 
 BLOCKS = {True: contact_lj.frictional_block, False: contact_lj.frictionless_block}
@@ -79,4 +79,31 @@ def test_forces_of_the_block_loop_are_those_of_a_pair_by_pair_loop():
         for k0 in range(0, n, step):
             pair_forces(law, g, pairs, split, 0, k0, min(k0 + step, n), 0.0, split.bufs[0], 0)
         forces.append(np.concatenate([g.fx.copy(), g.fy.copy(), g.torque.copy()]))
+    np.testing.assert_array_equal(forces[0], forces[1])
+
+
+@njit(error_model="numpy", fastmath=_jit.FASTMATH)
+def _forces_via_blocks(law, g, pairs, n, buf):
+    for b0 in range(0, n, BLOCK):
+        m = min(BLOCK, n - b0)
+        contact.block(law, g, pairs, np.uint64(b0), m, 0.0, buf)
+        add_block(law, g, pairs, np.uint64(b0), m, buf)
+
+
+def test_frictionless_scalar_loop_gives_the_forces_of_its_block_pass():
+    """The frictionless law's scalar loop (taken by blocks no thread shares) and its block
+    pass with the scatter (taken by blocks a thread shares) add the same bits."""
+    eng = _engine(False)
+    law, g, pairs, split = eng._law(), eng._grains(), eng._pairs(), eng._split()
+    n = int(pairs.count[0])
+    forces = []
+    for via_blocks in (False, True):
+        g.fx[:] = 0.0
+        g.fy[:] = 0.0
+        if via_blocks:
+            _forces_via_blocks(law, g, pairs, n, np.zeros(contact_lj.FRICTIONAL.n_out * BLOCK))
+        else:
+            pair_forces(law, g, pairs, split, 0, 0, n, 0.0, split.bufs[0], 0)
+        forces.append(np.concatenate([g.fx.copy(), g.fy.copy()]))
+    assert np.count_nonzero(forces[0]) > n / 4
     np.testing.assert_array_equal(forces[0], forces[1])
