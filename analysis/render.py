@@ -45,8 +45,9 @@ def chute_length(ds: xr.Dataset) -> float:
     """Period of the chute in x: the ``chute_length`` attribute, else n_base * spacing."""
     if "chute_length" in ds.attrs:
         return float(ds.attrs["chute_length"])
-    if "base_spacing" in ds.attrs and "base_x" in ds:
-        return float(ds.attrs["base_spacing"]) * ds["base_x"].count().item()
+    pitch = ds.attrs.get("base_pitch", ds.attrs.get("base_spacing"))  # 1.0: base_spacing
+    if pitch is not None and "base_x" in ds:
+        return float(pitch) * ds["base_x"].count().item()
     raise AnalysisError("cannot tell the chute length: no chute_length attribute")
 
 

@@ -249,7 +249,7 @@ class SyntheticRun:
             "layer_width": float(self.layer_width),
             "chute_length": float(self.chute_length),
             "base_diameter": BASE_DIAMETER,
-            "base_spacing": self.chute_length / n_base,
+            "base_pitch": self.chute_length / n_base,
             "rotation": bool(self.rotation),
             "title": "synthetic chute-flow run with planted answers",
         }

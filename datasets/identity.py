@@ -24,7 +24,7 @@ import hashlib
 import json
 from collections.abc import Mapping
 
-from datasets.schema import PARAM_PREFIX
+from datasets.schema import PARAM_PREFIX, current_attrs, current_scene
 
 #: Scene entries that are not physics, as (section, key) with key None for a whole
 #: section; ("name", None) and ("seed", None) are top-level keys.
@@ -53,8 +53,10 @@ def without(scene: Mapping, entries) -> dict:
 
 
 def physical_scene(scene: Mapping) -> dict:
-    """The scene without its non-physical entries (`NON_PHYSICAL`), as nested dicts."""
-    return without(scene, NON_PHYSICAL)
+    """The scene without its non-physical entries (`NON_PHYSICAL`), as nested dicts, its
+    keys under their current names (a scene recorded under an older name of a key has the
+    same key as today's)."""
+    return without(current_scene(dict(scene)), NON_PHYSICAL)
 
 
 def _digest(value) -> str:
@@ -155,7 +157,7 @@ def scene_parameters(attrs: Mapping) -> dict:
     ``param_<section>_<key>`` attributes (section names hold no underscore; booleans are
     stored as 0/1)."""
     out = {}
-    for name, value in attrs.items():
+    for name, value in current_attrs(dict(attrs)).items():
         if name.startswith(PARAM_PREFIX):
             path = name[len(PARAM_PREFIX):].replace("_", ".", 1)
             out[path] = value.item() if hasattr(value, "item") else value

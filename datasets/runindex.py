@@ -30,7 +30,7 @@ from datasets import h5files, schema
 from datasets.fileio import locked_for_writing, unusable_reason
 from datasets.validate import VALUE_CHECKED, header_problems, identity_problems
 
-INDEX_VERSION = 1
+INDEX_VERSION = 2  # 2: attributes under their current names (schema.current_attrs)
 ENV_VAR = "CHUTE_RUN_INDEX"
 # Files to read afresh from which child processes pay (about 0.5 s to start one, against
 # 10-14 ms a file).
@@ -161,6 +161,7 @@ def read_entry(path: str | os.PathLike) -> RunEntry:
                        f"cannot be read (truncated or corrupt file?): {text}")
         return entry
     entry.problems = header_problems(header, values)
+    entry.attrs = schema.current_attrs(header.attrs)
     entry.time = np.asarray(values.get(schema.TIME, np.zeros(0)), dtype=np.float64)
     entry.layer = np.asarray(values.get(schema.LAYER, np.zeros(0)), dtype=np.float64)
     return entry

@@ -180,13 +180,22 @@ REQUIRED_ATTRS = (
     "Conventions", "title", "institution", "source", "history", "references", "comment",
     "schema_name", "schema_version", "run_id", "run_status", "seed", "scene_json",
     "software_version", "command_line", "date_created", "rotation", "height_reference",
-    "dt", "layer_width", "chute_length", "base_diameter", "base_spacing", "scene_key",
+    "dt", "layer_width", "chute_length", "base_diameter", "base_pitch", "scene_key",
 )
 
 # Required attributes that older minor versions of the schema did not have, with the
 # version that introduced them: a 1.0 file without `scene_key` is valid (readers compute
 # it from scene_json).
 REQUIRED_SINCE = {"scene_key": (1, 1)}
+
+# Names that changed in 1.1, old -> new: "spacing" was both the base disks' centre spacing
+# over their diameter (a ratio, the scene's chute.base_spacing) and the spacing used (a
+# length, the attribute base_spacing). Readers present older files under the new names;
+# scenes written with the old key are read under the new one.
+RENAMED_ATTRS = {"base_spacing": "base_pitch",
+                 "param_chute_base_spacing": "param_chute_base_spacing_ratio"}
+RENAMED_SCENE_KEYS = {("chute", "base_spacing"): ("chute", "base_spacing_ratio")}
+RENAMED_IN = (1, 1)
 
 # Prefix of the typed scene-parameter attributes: param_<section>_<key>, e.g.
 # param_protocol_beta_deg. Booleans are stored as int8 0/1 (netCDF has no bool).
@@ -255,8 +264,32 @@ def is_run_status(text: str) -> bool:
 
 
 def required_attrs(version: tuple[int, int]) -> tuple[str, ...]:
-    """The global attributes a file of schema `version` (major, minor) must carry."""
-    return tuple(a for a in REQUIRED_ATTRS if REQUIRED_SINCE.get(a, (0, 0)) <= version)
+    """The global attributes a file of schema `version` (major, minor) must carry, under
+    the names that version used."""
+    old_name = {new: old for old, new in RENAMED_ATTRS.items()}
+    return tuple(a if version >= RENAMED_IN else old_name.get(a, a) for a in REQUIRED_ATTRS
+                 if REQUIRED_SINCE.get(a, (0, 0)) <= version)
+
+
+def current_attrs(attrs: dict) -> dict:
+    """Global attributes under the current names (`RENAMED_ATTRS`), in their order; an
+    attribute already present under its new name is kept as it is."""
+    return {(new if (new := RENAMED_ATTRS.get(k)) and new not in attrs else k): v
+            for k, v in attrs.items()}
+
+
+def current_scene(scene: dict) -> dict:
+    """Plain scene data (nested dicts) with renamed keys (`RENAMED_SCENE_KEYS`) under
+    their current names; a copy where anything was renamed, else `scene` itself."""
+    out = scene
+    for (section, old), (new_section, new) in RENAMED_SCENE_KEYS.items():
+        part = scene.get(section)
+        if isinstance(part, dict) and old in part:
+            if out is scene:
+                out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in scene.items()}
+            value = out[section].pop(old)
+            out.setdefault(new_section, {}).setdefault(new, value)
+    return out
 
 
 def fit_event_message(message: str) -> str:

@@ -165,7 +165,7 @@ class RunWriter:
             Global attributes: every name of `schema.REQUIRED_ATTRS` that the writer does
             not set itself (``run_id``, ``seed``, ``scene_json``, ``command_line``,
             ``software_version``, ``dt``, ``layer_width``, ``chute_length``,
-            ``base_diameter``, ``base_spacing``; ``rotation`` may be omitted and then comes
+            ``base_diameter``, ``base_pitch``; ``rotation`` may be omitted and then comes
             from `layout`), any ``param_*`` scene parameters, optional names of
             `schema.OPTIONAL_ATTRS`, and overrides of `schema.DEFAULTED_ATTRS`.
         overwrite : bool, default False

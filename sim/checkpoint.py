@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from datasets.fileio import fsync_dir
+from datasets.schema import current_scene
 from sim import faults
 from sim.runfiles import tmp_of
 # Intervals (records, or settling intervals) between checkpoints. A checkpoint of the base
@@ -72,7 +73,7 @@ class Checkpoint:
 
     @property
     def scene_data(self) -> dict:
-        return json.loads(self.meta["scene_json"])
+        return current_scene(json.loads(self.meta["scene_json"]))
 
     @property
     def saved_by(self) -> dict:

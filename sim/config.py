@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from datasets.schema import GRAIN_FIELDS
+from datasets.schema import GRAIN_FIELDS, current_scene
 
 SIGMA_PER_DIAMETER = 2.0 ** (-1.0 / 6.0)  # MODEL.md: d = 2**(1/6) sigma
 DAMPING_VELOCITIES = ("predicted", "half_step")
@@ -96,13 +96,13 @@ class Chute:
     base: bool = True             # the rough base of fixed disks
     top_wall: bool = True
     base_diameter: float = 2.0 / 3.0   # small grain diameter reduced by a third
-    base_spacing: float = 1.1          # centre spacing over base diameter (rounded to fit)
+    base_spacing_ratio: float = 1.1    # centre spacing over base diameter (rounded to fit)
 
     @property
     def n_base(self) -> int:
         if not self.base:
             return 0
-        return max(1, round(self.length / (self.base_spacing * self.base_diameter)))
+        return max(1, round(self.length / (self.base_spacing_ratio * self.base_diameter)))
 
     @property
     def base_pitch(self) -> float:
@@ -338,6 +338,7 @@ def scene_from_dict(data: dict, *, validate: bool = True, problems: Problems | N
     problems = problems if problems is not None else Problems()
     if not isinstance(data, dict):
         raise ConfigError([f"a scene must be a table of sections, got {type(data).__name__}"])
+    data = current_scene(data)  # keys renamed since (files written before keep them)
     kwargs: dict[str, Any] = {}
     for key, value in data.items():
         if key not in _TOP_KEYS:
@@ -512,7 +513,7 @@ def validate_scene(scene: Scene, problems: Problems | None = None, *, load=None)
     _range(p, "chute.length", ch.length, 1.0, 1e7)
     _range(p, "chute.height", ch.height, 1.0, 1e6)
     _range(p, "chute.base_diameter", ch.base_diameter, 0.05, 10.0)
-    _range(p, "chute.base_spacing", ch.base_spacing, 1.0, 1.5)
+    _range(p, "chute.base_spacing_ratio", ch.base_spacing_ratio, 1.0, 1.5)
     _range(p, "protocol.beta_deg", pr.beta_deg, -90.0, 90.0)
     _range(p, "protocol.g", pr.g, 0.0, 1e4)
     _range(p, "protocol.dt", pr.dt, 0.0, 0.1, lo_open=True)
@@ -550,8 +551,9 @@ def validate_scene(scene: Scene, problems: Problems | None = None, *, load=None)
                   f"chute.length = {ch.length:g} must be at least 3 x (largest diameter + "
                   f"neighbor.skin) = {3 * (d_max + nb.skin):g} for the periodic neighbour cells")
     if not p.bad("chute") and ch.base and ch.base_pitch < ch.base_diameter:
-        p.add("chute.base_spacing",
-              f"chute.base_spacing = {ch.base_spacing:g} makes the base disks overlap")
+        p.add("chute.base_spacing_ratio",
+              f"chute.base_spacing_ratio = {ch.base_spacing_ratio:g} makes the base disks "
+              f"overlap")
     if not p.bad("grains", "chute"):
         _check_explicit_overlaps(scene, p)
     if not p.bad(*_DT_KEYS):

@@ -51,7 +51,8 @@ from sim.stability import Load
 
 # Scene entries a run may change against the state it starts from (the grains, the base
 # and the chute's period come from the state).
-LOCKED = ("grains", "chute.length", "chute.base", "chute.base_diameter", "chute.base_spacing")
+LOCKED = ("grains", "chute.length", "chute.base", "chute.base_diameter",
+          "chute.base_spacing_ratio")
 # Entries the engine's saved state does not depend on: a new scene that differs from the
 # parent's only in these can take the parent's exact state (gravity enters the kicks, not
 # the saved contact forces).
@@ -100,7 +101,7 @@ class ParentState:
 
     @property
     def scene_data(self) -> dict:
-        return json.loads(self.attrs["scene_json"])
+        return schema.current_scene(json.loads(self.attrs["scene_json"]))
 
     @property
     def is_last(self) -> bool:

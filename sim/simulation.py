@@ -78,7 +78,7 @@ def dataset_attributes(scene: Scene, command_line: str, run_id: str) -> dict:
         "layer_width": scene.output.layer_width,
         "chute_length": ch.length,
         "base_diameter": ch.base_diameter,
-        "base_spacing": ch.base_pitch,
+        "base_pitch": ch.base_pitch,
         **provenance_attributes(),
     }
     attrs.update(scene_parameter_attributes(scene))

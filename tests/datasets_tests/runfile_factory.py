@@ -30,7 +30,7 @@ def run_attrs(run_id: str = "run-0", **overrides) -> dict:
         "layer_width": 1.0,
         "chute_length": 12.0,
         "base_diameter": 2 / 3,
-        "base_spacing": 0.75,
+        "base_pitch": 0.75,
         "param_protocol_beta_deg": 20.0,
         "param_contact_mu": 0.5,
         "param_contact_gamma_n": 100.0,

@@ -7,7 +7,7 @@ import json
 import pytest
 from runfile_factory import run_attrs, write_run
 
-from datasets import identity
+from datasets import identity, schema
 from datasets.reader import open_runs
 
 SCENE = {"name": "base", "seed": 1,
@@ -41,6 +41,27 @@ def test_the_scene_key_ignores_what_is_not_physics(path, value):
     ("grains.explicit", [{"x": 1.0, "y": 2.0}])])
 def test_the_scene_key_follows_the_physics(path, value):
     assert identity.scene_key(_with(path, value)) != identity.scene_key(SCENE)
+
+
+def test_a_scene_under_an_older_key_name_has_the_same_key():
+    # schema 1.0 called the base's spacing ratio chute.base_spacing
+    new = _with("chute", {"base_spacing_ratio": 1.2, "length": 75.0})
+    old = _with("chute", {"base_spacing": 1.2, "length": 75.0})
+    assert identity.scene_key(old) == identity.scene_key(new)
+    assert identity.scene_key(old) != identity.scene_key(
+        _with("chute", {"base_spacing_ratio": 1.3, "length": 75.0}))
+    assert schema.current_scene(old)["chute"] == {"base_spacing_ratio": 1.2, "length": 75.0}
+    assert old["chute"] == {"base_spacing": 1.2, "length": 75.0}  # not changed in place
+
+
+def test_older_attribute_names_are_read_under_the_current_ones():
+    old = {"base_spacing": 0.7, "param_chute_base_spacing": 1.1, "dt": 0.001}
+    assert schema.current_attrs(old) == {"base_pitch": 0.7,
+                                         "param_chute_base_spacing_ratio": 1.1, "dt": 0.001}
+    assert identity.scene_parameters(old) == {"chute.base_spacing_ratio": 1.1}
+    assert "base_spacing" in schema.required_attrs((1, 0))
+    assert "base_pitch" in schema.required_attrs((1, 1))
+    assert "base_spacing" not in schema.required_attrs((1, 1))
 
 
 def test_the_key_of_json_text_is_the_key_of_the_scene():

@@ -103,6 +103,12 @@ def test_schema_1_0_files_are_read_and_keyed(old_files):
             assert list(sim["event_message"].values[0]) == list(plain["event_message"].values)
         assert sim["scene_key"].item() == key
         assert sim["protocol.beta_deg"].item() == 20.0
+        # 1.0's names for the base's spacing ratio and pitch, read under 1.1's
+        assert sim["chute.base_spacing_ratio"].item() == plain.attrs["param_chute_base_spacing"]
+        assert "chute.base_spacing" not in sim.coords
+    with open_run(sim_path) as one:
+        assert one.attrs["base_pitch"] == plain.attrs["base_spacing"]
+        assert "base_spacing" not in one.attrs
         synthetic = [k for k, p in zip(ds["scene_key"].values, ds.path.values)
                      if "synthetic" in p]
         assert len(set(synthetic)) == 1  # five seeds of one scene

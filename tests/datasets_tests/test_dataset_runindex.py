@@ -9,7 +9,7 @@ import numpy as np
 from runfile_factory import run_attrs, write_run
 
 from datasets.reader import open_runs
-from datasets.runindex import RunIndex
+from datasets.runindex import INDEX_VERSION, RunIndex
 
 
 def test_a_second_open_reads_no_file_until_one_changes(tmp_path):
@@ -46,7 +46,7 @@ def test_the_index_can_be_off_or_broken(tmp_path):
     with open_runs(path, index=broken) as ds:
         assert ds.sizes["run"] == 1
     assert broken.read_afresh == 1
-    assert json.loads(index_file.read_text())["version"] == 1  # rewritten whole
+    assert json.loads(index_file.read_text())["version"] == INDEX_VERSION  # rewritten whole
 
 
 def test_bad_files_are_remembered_with_their_reason(tmp_path):

@@ -387,3 +387,11 @@ def test_chute_analyze_names_the_file_and_the_reason(bad_file, tmp_path):
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(f"chute-analyze: error: {path}: ")
     assert needle in lines[0]
+
+
+def test_the_older_name_of_the_base_spacing_ratio_is_read_under_the_new_one():
+    scene = scene_from_dict({"chute": {"base_spacing": 1.2}})
+    assert scene.chute.base_spacing_ratio == 1.2
+    rc, lines = _sim_run(["--show-scene", "--set", "chute.base_spacing=2.0"])
+    assert rc == 2 and len(lines) == 1
+    assert "chute.base_spacing_ratio" in lines[0] and "1.5" in lines[0]
