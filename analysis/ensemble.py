@@ -305,8 +305,8 @@ def format_value(name: str, value) -> str:
     if path == "grains.d_small_min" and isinstance(value, (float, int, np.number)):
         return ("monodisperse" if value >= 1 else
                 f"polydisperse (small d from {value:g} to 1)")
-    if isinstance(value, (float, np.floating)) and np.isnan(value):
-        text = "unset"
+    if (isinstance(value, (float, np.floating)) and np.isnan(value)) or value == "":
+        text = "unset"  # a run that does not record the parameter
     elif isinstance(value, (float, int, np.floating, np.integer)):
         text = f"{value:g}"
     else:
@@ -408,7 +408,7 @@ def groups(ds: xr.Dataset | xr.DataArray, by: str | None = None) -> list[Group]:
         out = []
         for key, idx in zip(uniq, index_sets):
             params = {d: _value(ds[d].to_numpy()[idx[0]]) for d in diff}
-            label = ", ".join(format_value(d, v) for d, v in params.items()) or f"scene {key}"
+            label = _label([format_value(d, v) for d, v in params.items()], key)
             out.append(Group(idx, key, key, label, params))
         return sorted(out, key=lambda g: g.label)
     values = ds[name].to_numpy()
@@ -423,10 +423,26 @@ def groups(ds: xr.Dataset | xr.DataArray, by: str | None = None) -> list[Group]:
     out = []
     for (key, val), idx in zip(pairs, index_sets):
         params = {d: _value(ds[d].to_numpy()[idx[0]]) for d in diff}
-        label = ", ".join([format_value(name, val)] + [format_value(d, v)
-                                                        for d, v in params.items()])
+        label = _label([format_value(name, val)] + [format_value(d, v)
+                                                    for d, v in params.items()], key)
         out.append(Group(idx, key, val, label, params))
     return sorted(out, key=lambda g: (_sort_key(g.value), g.label))
+
+
+#: Entries a group label names at most; the rest are counted and the scene key added, so
+#: labels stay readable (and distinct) when scenes differ in many parameters. Every
+#: differing parameter is a coordinate along ``group`` all the same.
+LABEL_ENTRIES = 4
+
+
+def _label(entries: list[str], key: str) -> str:
+    if not entries:
+        return f"scene {key}"
+    if len(entries) <= LABEL_ENTRIES:
+        return ", ".join(entries)
+    rest = len(entries) - LABEL_ENTRIES
+    return (", ".join(entries[:LABEL_ENTRIES])
+            + f" and {rest} more parameter{'s' if rest > 1 else ''} (scene {key})")
 
 
 def _sort_key(v):

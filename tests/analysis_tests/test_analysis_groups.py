@@ -54,6 +54,21 @@ def test_three_scenes_at_one_beta_are_labelled_by_what_differs(opened, mixed_run
     assert (res.sel(group=[lab for lab in labels if "polydisperse" in lab][0])["n"] == 1).all()
 
 
+def test_labels_of_scenes_that_differ_in_many_parameters_stay_short(opened, tmp_path):
+    base = beta_run(20.0, 0, noise=0.02)
+    other = dataclasses.replace(base, rotation=False, speed=3.0, d_small_min=0.75,
+                                d_large=3.0, surface=25.0)
+    paths = [base.write(tmp_path / "a.nc"), other.write(tmp_path / "b.nc")]
+    res = segregation.flow_speed(opened.runs(paths)).compute()
+    labels = list(res["group"].values)
+    assert len(set(labels)) == 2
+    for label, key in zip(labels, res["scene_key"].values):
+        assert label.count(",") == ens.LABEL_ENTRIES - 1
+        assert label.endswith(f"more parameters (scene {key})")
+    along_group = [c for c in res.coords if res[c].dims == ("group",)]
+    assert len(along_group) > ens.LABEL_ENTRIES + 2  # every difference, as a coordinate
+
+
 def test_without_by_each_scene_is_averaged_alone(capsys, tmp_path, opened, mixed_runs):
     res = segregation.flow_speed(opened.runs(mixed_runs[:3])).compute()
     assert res.attrs["grouped_by"] == "scene_key" and res.sizes["group"] == 2
