@@ -198,7 +198,7 @@ def table_lines(table, betas) -> list[str]:
     return lines
 
 
-def findings(table, corr: dict, poly_note: str, split_table) -> list[str]:
+def findings(table, corr: dict, poly_matters: bool, poly_note: str, split_table) -> list[str]:
     from analysis import claims, onset
 
     base = next(i for i in table if i.name == "base case")
@@ -240,7 +240,8 @@ def findings(table, corr: dict, poly_note: str, split_table) -> list[str]:
                         "more layering, less rise" if key == "rise" and c["rho"] < 0 and
                         c["p"] < 0.05 else "no significant rank correlation (p ≥ 0.05 or "
                                            "the other sign)") + ".")
-    lines.append(f"- Polydispersity matters: {poly_note}.")
+    lines.append(f"- Polydispersity {'matters' if poly_matters else 'does not matter'}: "
+                 f"{poly_note}.")
     if split_table:
         parts = []
         for i in split_table:
@@ -347,7 +348,7 @@ def main(argv=None) -> int:
               "at a time; rose k/n: in k of n runs the large grains rose significantly.", ""]
     lines += table_lines(table, betas)
     lines += ["", "![onset](onset.png)", "", "## Findings", ""]
-    lines += findings(table, corr, poly_note, split_table)
+    lines += findings(table, corr, matters, poly_note, split_table)
     lines += ["", "## Runs and cost", "",
               "Runs: t = 501 after the tilt (334,000 steps of dt = 1.5e-3; g = 5 and 20: the "
               "same number of units sqrt(d/g); γ_n = 300 and the widest mixture at dt = 1e-3), "
