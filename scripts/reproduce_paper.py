@@ -310,13 +310,17 @@ def write_report(path: Path, mode: str, out: Path, runs: dict, made: dict, measu
         lines += ["> **Quick mode**: small scenes (about 400 grains, L = 25) and short runs: "
                   "the pipeline is exercised, the physics is not converged; the verdicts "
                   "below say nothing about the paper.", ""]
-    lines += ["Every claim of the paper is measured twice: at **the paper's parameters** "
-              "and at **slopes shifted by +8°** (the paper's base case β = 20 at 28, its "
-              "Figs. 5/6 slope 17 at 25), where this model's large grains rise. Numbers are "
-              "means over the runs of an ensemble ± the standard error of the mean over "
-              "runs; every verdict is computed from the runs by the rule given for it "
-              "(`analysis.claims`), with the windows and thresholds of `analysis.windows` "
-              "listed at the end.", ""]
+    shifted = ("at **slopes shifted by +8°** (the paper's base case β = 20 at 28, its "
+               "Figs. 5/6 slope 17 at 25), where this model's large grains rise")
+    lines += [("Every claim of the paper is measured twice: at **the paper's parameters** "
+               f"and {shifted}." if "shifted" in measured else
+               "Every claim of the paper is measured at **the paper's parameters**; the "
+               f"second setting, {shifted}, was not run for this report "
+               "(`--settings shifted`).")
+              + " Numbers are means over the runs of an ensemble ± the standard error of "
+              "the mean over runs; every verdict is computed from the runs by the rule given "
+              "for it (`analysis.claims`), with the windows and thresholds of "
+              "`analysis.windows` listed at the end.", ""]
     for s in measured:
         lines.append(f"- {SETTING_TEXT[s]}: {params[s]}")
     lines += ["", "## Verdicts", "", "| claim | figure | " + " | ".join(
