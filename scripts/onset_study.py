@@ -337,24 +337,33 @@ def main(argv=None) -> int:
     wall = sum(c["wall_s"] for c in cost)
     lines = ["# Which ingredient sets the onset slope", "",
              f"Written {time.strftime('%Y-%m-%d %H:%M')} by `python scripts/onset_study.py"
-             f"{' --quick' if args.quick else ''}` (specs `sweeps/{MAIN}`, "
-             f"`sweeps/{POLY}`).", ""]
+             f"{''.join(' ' + a for a in (argv if argv is not None else sys.argv[1:]))}` "
+             f"(specs `sweeps/{MAIN}`, `sweeps/{POLY}`).", ""]
     if args.quick:
         lines += ["> **Quick mode**: small scenes and very short runs; the numbers say "
                   "nothing about the model.", ""]
-    lines += ["In this model the large grains of the paper's base case (monodisperse small "
-              "grains) do not rise at the paper's β = 20. The table brackets the smallest "
-              "slope at which they rise, for the base case and for one ingredient changed "
-              "at a time; rose k/n: in k of n runs the large grains rose significantly.", ""]
+    base = next((i for i in table if i.name == "base case"), None)
+    lines += ["The table brackets the smallest slope at which the large grains rise, for "
+              "the paper's base case (monodisperse small grains" +
+              (f": onset {base.onset_text}" if base is not None else "") +
+              ") and for one ingredient changed at a time; rose k/n: in k of n runs the "
+              "large grains rose significantly." +
+              ("" if args.variants is None else
+               f" Only these variants of the spec were run: {', '.join(args.variants)}."),
+              ""]
     lines += table_lines(table, betas)
     lines += ["", "![onset](onset.png)", "", "## Findings", ""]
     lines += findings(table, corr, matters, poly_note, split_table)
     lines += ["", "## Runs and cost", "",
               "Runs: t = 501 after the tilt (334,000 steps of dt = 1.5e-3; g = 5 and 20: the "
               "same number of units sqrt(d/g); γ_n = 300 and the widest mixture at dt = 1e-3), "
-              "profiles in layers 0.25 d thick, 2 seeds a point, 4 where the first two "
-              "disagree, the bracket extended by 2° steps where it is open (see "
-              "`scripts/onset_study.py`).", "",
+              "profiles in layers 0.25 d thick, 2 seeds a point" +
+              (f", then {args.rounds} follow-up round(s): 4 seeds where the first two "
+               "disagree, the bracket extended by 2° steps where it is open"
+               if args.rounds else ", no follow-up rounds (`--rounds 0`): brackets that "
+               "are open stay open") +
+              ("; the polydispersity split was not run (`--no-split`)" if args.no_split
+               else "") + " (see `scripts/onset_study.py`).", "",
               "| stage | runs (piles) | steps | core-seconds | µs a step | wall [s] |",
               "|---|---|---|---|---|---|"]
     for c in cost:
