@@ -46,19 +46,9 @@ def variant_files(out: Path, sweep: str, variant: str) -> list[str]:
 
 
 def open_files(files):
-    import warnings
+    from reproduce_paper import open_completed  # scripts/ is on sys.path (above)
 
-    import numpy as np
-
-    import analysis
-
-    if not files:
-        return None
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        ds = analysis.open_runs(files, skip_bad=True)
-    keep = np.flatnonzero(ds["run_status"].to_numpy() == "completed")
-    return ds.isel(run=keep) if keep.size else None
+    return open_completed(files)
 
 
 def ingredient_of(out: Path, sweep: str, variant: str):

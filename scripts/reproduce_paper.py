@@ -137,11 +137,16 @@ def run_all(sweeps: dict, out: Path, scheduler: str | None, workers: int | None)
 
 def open_group(out: Path, sweep_name: str):
     """The completed runs of a sweep (its folder; the settled piles left out), or None."""
+    return open_completed(sorted(str(p) for p in (out / sweep_name).glob("*.nc")))
+
+
+def open_completed(files: list[str]):
+    """The completed runs among `files`, opened as one ensemble, or None (also used by
+    scripts/onset_study.py)."""
     import numpy as np
 
     import analysis
 
-    files = sorted(str(p) for p in (out / sweep_name).glob("*.nc"))
     if not files:
         return None
     with warnings.catch_warnings():
