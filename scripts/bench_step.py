@@ -28,7 +28,7 @@ from sim.kernels import neighbors as new_neighbors
 from sim.simulation import Simulation
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import baseline_kernels  # noqa: E402  (the kernels before issue 5, frozen)
+import baseline_kernels  # noqa: E402  (the first kernels, frozen)
 from baseline_kernels import forces as old_forces  # noqa: E402
 from baseline_kernels import neighbors as old_neighbors  # noqa: E402
 
@@ -96,7 +96,7 @@ def main(argv=None):
     p.add_argument("--settle", type=int, default=20000)
     p.add_argument("--develop", type=int, default=20000, help="flow steps before timing")
     p.add_argument("--no-baseline", action="store_true",
-                   help="skip the side-by-side run of the kernels before issue 5")
+                   help="skip the side-by-side run of the first kernels")
     p.add_argument("--threads", action="store_true",
                    help="also time 1 against 2 threads (parallel.threads) on long chutes "
                         "(wall time: run it on an idle machine)")
@@ -159,7 +159,7 @@ def main(argv=None):
     pairs = [("local rebuild criterion", name + " global", name)
              for name in ("b20 rotation", "b20 no rotation")]
     if not args.no_baseline:
-        pairs += [("all of issue 5 so far", name + " before", name)
+        pairs += [("against first kernels", name + " before", name)
                   for name in ("b20 rotation", "b20 no rotation")]
     print(f"\n{'change':24s} {'scene':17s} {'before ns':>9s} {'after ns':>9s} {'after/before':>12s}")
     for change, before, after in pairs:

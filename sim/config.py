@@ -19,7 +19,7 @@ from typing import Any
 
 from datasets.schema import GRAIN_FIELDS, current_scene
 
-SIGMA_PER_DIAMETER = 2.0 ** (-1.0 / 6.0)  # MODEL.md: d = 2**(1/6) sigma
+SIGMA_PER_DIAMETER = 2.0 ** (-1.0 / 6.0)  # docs/model.md: d = 2**(1/6) sigma
 DAMPING_VELOCITIES = ("predicted", "half_step")
 
 
@@ -85,7 +85,7 @@ class Contact:
 
     @property
     def frictional(self) -> bool:
-        """True when the transverse force exists, so grains carry spin (MODEL.md)."""
+        """True when the transverse force exists, so grains carry spin (docs/model.md)."""
         return self.rotation and self.mu > 0.0 and self.gamma_s > 0.0
 
 

@@ -1,4 +1,4 @@
-"""The kernels as they were before issue 5's speed work (commit cf1cc78), frozen, so that
+"""The kernels as they were before the speed work of commit cf1cc78, frozen, so that
 `scripts/bench_step.py` can time "before" and "after" side by side in one process.
 
 Only the imports differ from the original files (``sim.kernels`` -> ``baseline_kernels``).

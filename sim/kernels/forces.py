@@ -7,7 +7,7 @@ two random loads and the nearest-image branches per pair and step (measured: 12.
 ns a pair); x must then not be wrapped between builds, and it is not (the drift leaves it
 continuous; the build wraps it).
 
-The frictionless variant (no transverse force, MODEL.md) has no angular arrays and no
+The frictionless variant (no transverse force, docs/model.md) has no angular arrays and no
 tangential arithmetic at all, so a scene without rotation pays nothing for it. Forces are
 accumulated into fx, fy (and torque), which the caller zeroes, over the pairs k0 <= k < k1
 (the parallel kernels give each thread a range and its own force arrays); the loops return
@@ -69,7 +69,7 @@ def frictional_forces(x, y, vx, vy, omega, pair_i, pair_j, k0, k1, pair_shift, p
         dvx = vx[i] - vx[j]
         dvy = vy[i] - vy[j]
         f_normal = repulsion_over_r(inv_r * inv_r, pair_sig2[k]) * r - gamma_n * (dvx * nx + dvy * ny)
-        # contact point a_i = r sigma_i / (sigma_i + sigma_j) from centre i (MODEL.md)
+        # contact point a_i = r sigma_i / (sigma_i + sigma_j) from centre i (docs/model.md)
         a_i = pair_frac[k] * r
         a_j = r - a_i
         v_s = -dvx * ny + dvy * nx - (a_i * omega[i] + a_j * omega[j])

@@ -1,6 +1,6 @@
-"""Scalar contact laws of MODEL.md, inlined into the force loops.
+"""Scalar contact laws of docs/model.md, inlined into the force loops.
 
-Sign conventions (MODEL.md): r_ij = r_i - r_j, rhat = r_ij / r, shat = (-rhat_y, rhat_x),
+Sign conventions (docs/model.md): r_ij = r_i - r_j, rhat = r_ij / r, shat = (-rhat_y, rhat_x),
 angular velocity counter-clockwise positive, contact point a_i = r sigma_i/(sigma_i+sigma_j)
 from centre i.
 """
