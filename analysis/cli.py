@@ -30,10 +30,11 @@ import numpy as np
 import xarray as xr
 
 from analysis import ensemble as ens
-from analysis import fits, plots, profiles, render, segregation, windows
+from analysis import fits, plots, profiles, render, rheology, segregation, windows
 from analysis.errors import AnalysisError
 from datasets.errors import RunFileError
 from datasets.reader import open_runs
+from datasets.schema import RUN
 
 PROG = "chute-analyze"
 FIG_FORMATS = ("png", "pdf", "svg")
@@ -148,6 +149,10 @@ def _parser() -> argparse.ArgumentParser:
                     help="Figs. 5, 6: time of the snapshot (default: early / last record)")
     sp.add_argument("--skip-bad", action="store_true",
                     help="leave out files that cannot be read instead of stopping")
+
+    sp = common("rheology", "stress profiles, the momentum balance and the mu(I) curve of runs "
+                            "written with output.stress = true; without --t-min, after the "
+                            "spin-up")
 
     sp = common("summary", "one line per run plus segregation time and climb rate by group "
                            "(Fig. 11)")
@@ -740,7 +745,45 @@ def _compute(*objs):
     return tuple(o.compute() for o in objs)
 
 
+def cmd_rheology(ds: xr.Dataset, args) -> int:
+    prof = rheology.stress_profiles(ds, t_min=args.t_min, t_max=args.t_max,
+                                    skip_spinup=args.t_min is None)
+    fit = rheology.mu_of_i(prof)
+    bal = rheology.momentum_balance(prof)
+    fig, axes = _figure(1, 2)
+    plots.plot_mu_eff(prof, ax=axes[0])
+    plots.plot_mu_i(prof, fit, ax=axes[1])
+    rows = []
+    for r in np.argsort(prof["beta_deg"].to_numpy(), kind="stable"):
+        sub, b = prof.isel({RUN: r}), bal.isel({RUN: r})
+        rows.append([str(prof[RUN].values[r])[:8], float(sub["beta_deg"]),
+                     float(b["tan_beta"]), float(b["mu_eff_bulk"]), int(b["n_bulk"]),
+                     float(b["max_balance_shear"]), float(b["max_balance_pressure"]),
+                     float(sub["t_first"]), float(sub["t_last"])])
+    text = [f"stress per run ({prof.attrs['convention']}; bulk: {prof.attrs['bulk']}; "
+            f"{prof.attrs['window']})",
+            table(rows, ["run", "beta", "tan_beta", "mu_eff_bulk", "n_bulk", "max|shear-w sin|",
+                         "max|p-w cos|", "t_first", "t_last"]),
+            "(balance columns: the largest relative residual over the bulk layers of "
+            "tau = w sin(beta), p = w cos(beta), w the weight above the layer)"]
+    verdict = str(fit["verdict"].item())
+    if verdict == rheology.FITTED:
+        text.append(f"mu(I) = mu_s + (mu_2 - mu_s) / (1 + I_0 / I) over {int(fit['n_points'])} "
+                    f"bulk layers, I = {float(fit['i_min']):.3g} .. {float(fit['i_max']):.3g}: "
+                    f"mu_s {_pm(float(fit['mu_s']), float(fit['mu_s_se']))}, mu_2 "
+                    f"{_pm(float(fit['mu_2']), float(fit['mu_2_se']))}, I_0 "
+                    f"{_pm(float(fit['i_0']), float(fit['i_0_se']))}, rms "
+                    f"{float(fit['rms']):.3g} ({fit.attrs['errors']})")
+    else:
+        text.append(verdict)
+    res = prof.drop_vars([c for c in prof.coords if c not in (RUN, "layer", "beta_deg")])
+    res = xr.merge([res, fit.rename({v: f"fit_{v}" for v in fit.data_vars})],
+                   combine_attrs="drop_conflicts")
+    return _finish(fig, res, args, "\n".join(text))
+
+
 COMMANDS = {
+    "rheology": cmd_rheology,
     "profiles": cmd_profiles,
     "segregation": cmd_segregation,
     "flow": cmd_flow,

@@ -343,3 +343,51 @@ def _param_axis(name: str) -> str:
             "grains.d_large": f"large-grain diameter D [{LENGTH_UNIT}]",
             "grains.d_small_min": f"smallest small-grain diameter [{LENGTH_UNIT}]",
             }.get(path, name)
+
+
+def plot_mu_eff(prof: xr.Dataset, ax=None):
+    """Effective friction tau / p against height, one curve per run (bulk layers), with
+    tan(beta), which momentum balance demands in steady flow, dashed."""
+    import matplotlib.pyplot as plt
+
+    ax = _axes(ax)
+    betas = prof["beta_deg"].to_numpy() if "beta_deg" in prof.coords else None
+    colours = plt.cm.viridis(np.linspace(0, 0.9, max(prof.sizes["run"], 1)))
+    order = np.argsort(betas) if betas is not None else range(prof.sizes["run"])
+    seen = set()
+    for c, r in zip(colours, order):
+        sub = prof.isel(run=r)
+        mu = sub["mu_eff"].where(sub["bulk"])
+        label = f"β = {_fmt(betas[r])}°" if betas is not None else None
+        if label in seen:
+            label = None
+        seen.add(label)
+        ax.plot(mu, sub["layer"], "o-", ms=3, color=c, label=label)
+        ax.axvline(float(sub["tan_beta"]), color=c, ls="--", lw=0.8)
+    ax.set_xlabel("μ_eff = τ / p")
+    ax.set_ylabel("height [d]")
+    ax.set_title("bulk layers; dashed: tan β", fontsize="medium")
+    _legend(ax)
+    return ax
+
+
+def plot_mu_i(prof: xr.Dataset, fit: xr.Dataset, ax=None):
+    """mu_eff against the inertial number I, every bulk layer of every run, and the
+    fitted mu(I) curve where the fit applies (its verdict otherwise)."""
+    ax = _axes(ax)
+    ax.plot(fit["point_i"], fit["point_mu"], "o", ms=3, alpha=0.6,
+            label=f"{int(fit['n_points'])} bulk layers, {runs_text(prof.sizes['run'])}")
+    if np.isfinite(float(fit["mu_s"])):
+        from analysis.rheology import mu_i_model
+
+        i = np.geomspace(float(fit["i_min"]), float(fit["i_max"]), 100)
+        ax.plot(i, mu_i_model(i, float(fit["mu_s"]), float(fit["mu_2"]), float(fit["i_0"])),
+                "k-", label=f"μ(I): μ_s = {float(fit['mu_s']):.3g}, μ_2 = "
+                            f"{float(fit['mu_2']):.3g}, I_0 = {float(fit['i_0']):.3g}")
+    else:
+        ax.set_title(str(fit["verdict"].item()), fontsize="small")
+    ax.set_xscale("log")
+    ax.set_xlabel("inertial number I")
+    ax.set_ylabel("μ_eff = τ / p")
+    _legend(ax)
+    return ax

@@ -11,7 +11,12 @@ A `SyntheticRun` describes a run whose observables follow closed forms (no dynam
   (times ``1 + spin_base_peak exp(-z / 2) + spin_surface_peak exp(-(surface - z) / 2)``:
   peaks at the base and at the surface) below the surface, empty layers (count 0, NaN
   values) above it;
-- optional Gaussian noise of standard deviation `noise` on heights, speed and profiles.
+- optional Gaussian noise of standard deviation `noise` on heights, speed and profiles;
+- with `stress_law` = (mu_s, mu_2, I_0), a steady flow obeying that mu(I) law: layer
+  stresses in momentum balance with the weight above each layer (tau = w sin(beta),
+  p = w cos(beta), w from the planted area fraction as `analysis.rheology` computes it)
+  and the Bagnold velocity profile whose inertial number is everywhere the I at which
+  mu(I) = tan(beta); the base carries the whole weight.
 
 Per-grain series (``grain_fields``) are illustrative only: grains sit on a lattice and drift
 downstream; the large grains' mean height equals ``H(t)`` exactly. Files are written through
@@ -38,10 +43,13 @@ DT = 1e-3
 SETTLE_STEPS = 20_000
 
 
+_STRESS_LAYER = ("stress_xx_layer", "stress_xy_layer", "stress_yx_layer", "stress_yy_layer",
+                 "kinetic_stress_xx_layer", "kinetic_stress_xy_layer", "kinetic_stress_yy_layer")
+
 # Fields of SyntheticRun that plant the observables (the "physics" of a synthetic run).
 _PLANTED = ("surface", "shear_rate", "spin", "speed", "spinup_time", "alpha", "h0", "h_top",
             "rise_rate", "noise", "n_layer", "shear_length", "spin_base_peak",
-            "spin_surface_peak", "layering")
+            "spin_surface_peak", "layering", "stress_law")
 
 
 @dataclass(frozen=True)
@@ -87,6 +95,9 @@ class SyntheticRun:
         Steady climb rate instead of the sqrt law.
     noise : float
         Standard deviation of the Gaussian noise (0: exact).
+    stress_law : (mu_s, mu_2, I_0), optional
+        Plant a steady mu(I) flow with its stresses (module doc; the run then has the
+        stress variables of ``output.stress = true``).
     grain_fields : tuple of str
         Per-grain series to store.
     chunk_records : int
@@ -122,6 +133,7 @@ class SyntheticRun:
     noise: float = 0.0
     grain_fields: tuple[str, ...] = ("x", "y")
     chunk_records: int = 16
+    stress_law: tuple[float, float, float] | None = None
     extra_attrs: dict = field(default_factory=dict)
 
     # --- planted answers ----------------------------------------------------------------
@@ -205,7 +217,7 @@ class SyntheticRun:
     def layout(self) -> RunLayout:
         return RunLayout(n_grain=self.n_grain, n_layer=self.n_layer, n_base=self.base_x.size,
                          rotation=self.rotation, grain_fields=tuple(self.grain_fields),
-                         chunk_records=self.chunk_records)
+                         chunk_records=self.chunk_records, stress=self.stress_law is not None)
 
     def scene(self) -> dict:
         """The run's scene in the simulator's layout (sections of parameters), with the
@@ -282,6 +294,47 @@ class SyntheticRun:
         xl = (np.arange(self.n_large) + 0.5) * self.chute_length / max(self.n_large, 1)
         return np.concatenate([xs, xl]), np.concatenate([ys, np.zeros(self.n_large)])
 
+    def area_fraction(self, z):
+        return np.where(z < self.surface, 0.8 * (1.0 + self.layering * np.cos(
+            2.0 * np.pi * z / (np.sqrt(3.0) / 2.0))), 0.0)
+
+    def overburden(self, z):
+        """Weight per unit length above each layer (layer mean), as analysis.rheology
+        computes it from the area fraction: mass 4/pi per unit grain area, g = 10."""
+        mass = 4.0 / math.pi * self.area_fraction(z) * self.layer_width
+        return 10.0 * (mass[::-1].cumsum()[::-1] - 0.5 * mass)
+
+    def steady_inertial_number(self) -> float:
+        """The I at which the planted mu(I) equals tan(beta)."""
+        mu_s, mu_2, i_0 = self.stress_law
+        mu = math.tan(math.radians(self.beta_deg))
+        if not mu_s < mu < mu_2:
+            raise ValueError(f"tan(beta) = {mu:.3g} is outside mu_s .. mu_2: no steady flow")
+        return i_0 * (mu - mu_s) / (mu_2 - mu)
+
+    def bagnold_profile(self, z):
+        """vx at the layer centres: shear rate I sqrt(p / rho) integrated from the base."""
+        p = self.overburden(z) * math.cos(math.radians(self.beta_deg))
+        rate = self.steady_inertial_number() * np.sqrt(np.maximum(p, 0.0) / (4.0 / math.pi))
+        edges = np.concatenate([[0.0], z])
+        mid = np.concatenate([[rate[0]], 0.5 * (rate[1:] + rate[:-1])])
+        return np.cumsum(mid * np.diff(edges))
+
+    def _stress_record(self, z, sampled: bool) -> dict:
+        b = math.radians(self.beta_deg)
+        w = self.overburden(z)
+        nan = np.full(z.shape, np.nan)
+        zero = np.zeros(z.shape)
+        weight = 10.0 * float(self.static()["mass"].sum()) / self.chute_length
+        if not sampled:
+            return {"stress_steps": 0, **{n: nan for n in _STRESS_LAYER}, "base_traction_x":
+                    np.nan, "base_traction_y": np.nan}
+        return {"stress_steps": 100, "stress_xx_layer": -w * math.cos(b),
+                "stress_xy_layer": w * math.sin(b), "stress_yx_layer": w * math.sin(b),
+                "stress_yy_layer": -w * math.cos(b), "kinetic_stress_xx_layer": zero,
+                "kinetic_stress_xy_layer": zero, "kinetic_stress_yy_layer": zero,
+                "base_traction_x": weight * math.sin(b), "base_traction_y": -weight * math.cos(b)}
+
     def records(self) -> Iterator[dict]:
         """One dict per record: ``time``, ``step`` and every record variable of the layout."""
         rng = np.random.default_rng(self.seed)
@@ -318,9 +371,11 @@ class SyntheticRun:
                 "count_large_layer": np.where(
                     (z - self.layer_width / 2 <= h) & (h < z + self.layer_width / 2),
                     float(self.n_large), 0.0),
-                "area_fraction_layer": np.where(filled, 0.8 * (1.0 + self.layering * np.cos(
-                    2.0 * np.pi * z / (np.sqrt(3.0) / 2.0))), 0.0),
+                "area_fraction_layer": self.area_fraction(z),
             }
+            if self.stress_law is not None:
+                rec.update(self._stress_record(z, t > 0))
+                rec["vx_layer"] = np.where(filled, self.bagnold_profile(z), np.nan)
             if self.rotation:
                 rec["rotational_energy"] = 0.01 * self.n_grain
                 rec["omega_layer"] = np.where(filled, self.spin_profile(z) + noise(z.shape),

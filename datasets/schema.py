@@ -1,4 +1,4 @@
-"""The run-dataset contract (schema version 1.1): dimensions, variables and attributes.
+"""The run-dataset contract (schema version 1.2): dimensions, variables and attributes.
 
 One table drives the writer, the validator and the reader, so the three cannot drift apart.
 Everything is in reduced units (docs/model.md): length = small-grain diameter, mass = mass of a
@@ -13,6 +13,8 @@ Layout of one run file::
     records     per grain (time, grain): x, y, vx, vy, omega         -- opt-in per scene
                 per sample (time): mean_vx, mean_height_large, ...
                 profiles (time, layer): vx_layer, omega_layer, count_layer, ...
+                stresses (time, layer): stress_yx_layer, ...; base_traction_x, ... (time)
+                                                                  -- opt-in per scene
     events      event_time, event_step, event_kind, event_message (event)
 
 Versions (readers accept every 1.x file):
@@ -30,6 +32,9 @@ Versions (readers accept every 1.x file):
   itself). A run continued (extended) from a state saved by other software or on another
   machine says how in ``inexact_continuation``. Event kind ``extend``: the run was
   continued for more measured steps in the same file.
+- 1.2: a scene with ``output.stress = true`` adds the layer stresses
+  (``stress_xx_layer`` .. ``kinetic_stress_yy_layer``), ``stress_steps`` and the base
+  traction (``base_traction_x``, ``base_traction_y``); files without them are as in 1.1.
 """
 
 from __future__ import annotations
@@ -37,7 +42,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 SCHEMA_NAME = "chute-run"
-SCHEMA_VERSION = "1.1"
+SCHEMA_VERSION = "1.2"
 SCHEMA_MAJOR = 1
 CONVENTIONS = "CF-1.11"
 
@@ -72,8 +77,9 @@ RUN_STATUS_FAILED_PREFIX = "failed"
 
 # When a variable is present. None: always. "rotation": only for scenes with the transverse
 # force (rotating grains). "grain_field": per-grain series the scene asked for in
-# output.grain_fields (and, for omega, only when rotating).
-ALWAYS, ROTATION, GRAIN_FIELD = None, "rotation", "grain_field"
+# output.grain_fields (and, for omega, only when rotating). "stress": only for scenes with
+# output.stress = true (since 1.2).
+ALWAYS, ROTATION, GRAIN_FIELD, STRESS = None, "rotation", "grain_field", "stress"
 
 # Role of a variable: "coord" and "static" are written once (or per record for the time
 # coordinates), "record" is appended every sample, "event" every event.
@@ -98,6 +104,27 @@ _PROFILE_COMMENT = (
     "one) of the sample interval ending at this time (profile_steps of them), averaged "
     "horizontally over the whole chute length; a grain belongs to the layer that holds its "
     "centre"
+)
+
+_STRESS_CELLS = "time: mean layer: mean"
+_STRESS_COMMENT = (
+    "Cauchy stress in reduced units (force per unit length), tension positive: sigma_ab is "
+    "the b component of the force per unit length across a plane whose normal is a, so "
+    "the pile's weight makes stress_yy negative; kinetic part (velocity fluctuations about "
+    "the layer's mass-weighted mean over the interval) plus contact part (sum of r_a f_b "
+    "over the contacts, each branch vector split over the layers it crosses by the share "
+    "of its height range inside each), over the layer area; sampled every stress_stride-th "
+    "integration step of the interval ending at this time (stress_steps of them)"
+)
+_KINETIC_COMMENT = (
+    "minus the sum of m (v_a - <v_a>)(v_b - <v_b>) over the grains whose centre lies in the "
+    "layer, over the layer area; <v> the layer's mass-weighted mean velocity over the "
+    "interval; sampled as stress_yy_layer is"
+)
+_BASE_COMMENT = (
+    "sum of the contact forces on the fixed base disks over the chute length, mean over the "
+    "stress samples of the interval ending at this time; in steady flow it balances the "
+    "weight of the grains: x = M g sin(beta) / L, y = -M g cos(beta) / L"
 )
 
 VARIABLES: tuple[Var, ...] = (
@@ -161,6 +188,35 @@ VARIABLES: tuple[Var, ...] = (
     Var("area_fraction_layer", (TIME, LAYER), "f8",
         "area of the grains whose centre lies in the layer over the layer area", RECORD,
         attrs={"cell_methods": _PROFILE_CELLS, "comment": _PROFILE_COMMENT}),
+    # --- stresses and the base (output.stress; since 1.2) ---------------------------------
+    Var("stress_steps", (TIME,), "i8", "integration steps sampled in the stresses and the base "
+        "traction", RECORD, units=None, when=STRESS),
+    Var("stress_xx_layer", (TIME, LAYER), "f8", "layer stress, xx component", RECORD,
+        when=STRESS, attrs={"cell_methods": _STRESS_CELLS, "comment": _STRESS_COMMENT}),
+    Var("stress_xy_layer", (TIME, LAYER), "f8",
+        "layer stress, x-normal plane, y (upward) force component", RECORD, when=STRESS,
+        attrs={"cell_methods": _STRESS_CELLS, "comment": _STRESS_COMMENT}),
+    Var("stress_yx_layer", (TIME, LAYER), "f8",
+        "layer shear stress: y-normal (horizontal) plane, x (downstream) force component",
+        RECORD, when=STRESS, attrs={"cell_methods": _STRESS_CELLS, "comment": _STRESS_COMMENT}),
+    Var("stress_yy_layer", (TIME, LAYER), "f8",
+        "layer normal stress on horizontal planes (minus the pressure they carry)", RECORD,
+        when=STRESS, attrs={"cell_methods": _STRESS_CELLS, "comment": _STRESS_COMMENT}),
+    Var("kinetic_stress_xx_layer", (TIME, LAYER), "f8",
+        "kinetic part of the layer stress, xx component", RECORD, when=STRESS,
+        attrs={"cell_methods": _STRESS_CELLS, "comment": _KINETIC_COMMENT}),
+    Var("kinetic_stress_xy_layer", (TIME, LAYER), "f8",
+        "kinetic part of the layer stress, xy (= yx) component", RECORD, when=STRESS,
+        attrs={"cell_methods": _STRESS_CELLS, "comment": _KINETIC_COMMENT}),
+    Var("kinetic_stress_yy_layer", (TIME, LAYER), "f8",
+        "kinetic part of the layer stress, yy component", RECORD, when=STRESS,
+        attrs={"cell_methods": _STRESS_CELLS, "comment": _KINETIC_COMMENT}),
+    Var("base_traction_x", (TIME,), "f8",
+        "downstream force of the grains on the base per unit chute length", RECORD,
+        when=STRESS, attrs={"cell_methods": "time: mean", "comment": _BASE_COMMENT}),
+    Var("base_traction_y", (TIME,), "f8",
+        "upward force of the grains on the base per unit chute length", RECORD,
+        when=STRESS, attrs={"cell_methods": "time: mean", "comment": _BASE_COMMENT}),
     # --- event log ------------------------------------------------------------------------
     Var("event_time", (EVENT,), "f8", "time of the event since the tilt", EVENT_ROLE),
     Var("event_step", (EVENT,), "i8", "integration step of the event", EVENT_ROLE, units=None),
@@ -220,11 +276,14 @@ RUN_COORDINATES = {
 }
 
 
-def expected_variables(*, rotation: bool, grain_fields: tuple[str, ...] | list[str]) -> list[Var]:
+def expected_variables(*, rotation: bool, grain_fields: tuple[str, ...] | list[str],
+                       stress: bool = False) -> list[Var]:
     """The variables a file of this kind must hold (and the only ones it may hold)."""
     out = []
     for v in VARIABLES:
         if v.when == ROTATION and not rotation:
+            continue
+        if v.when == STRESS and not stress:
             continue
         if v.when == GRAIN_FIELD:
             if v.name not in grain_fields or (v.name == "omega" and not rotation):
@@ -302,9 +361,11 @@ def fit_event_message(message: str) -> str:
     return data[:room].decode("utf-8", errors="ignore") + TRUNCATION_MARK
 
 
-def record_variables(*, rotation: bool, grain_fields: tuple[str, ...] | list[str]) -> list[Var]:
+def record_variables(*, rotation: bool, grain_fields: tuple[str, ...] | list[str],
+                     stress: bool = False) -> list[Var]:
     """The per-sample variables `RunWriter.append` takes (time and step excluded)."""
-    return [v for v in expected_variables(rotation=rotation, grain_fields=grain_fields)
+    return [v for v in expected_variables(rotation=rotation, grain_fields=grain_fields,
+                                          stress=stress)
             if v.role == RECORD]
 
 # Boundary variables (CF 7.1) share their parent coordinate's long_name and units; CF

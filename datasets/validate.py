@@ -190,7 +190,12 @@ def _content_problems(attrs: dict, variables: list[str]) -> tuple[list[str], lis
     else:  # reported above; guess from the content so the variable checks stay useful
         rotation = "omega_layer" in variables
     fields = [f for f in schema.GRAIN_FIELDS if f in variables]
-    expected = schema.expected_variables(rotation=rotation, grain_fields=fields)
+    # stresses: all of them or none, and only since 1.2
+    stress = any(v.when == schema.STRESS and v.name in variables for v in schema.VARIABLES)
+    if stress and version < (1, 2):
+        out.append(f"stress variables in a schema {attrs['schema_version']} file (they came "
+                   f"with 1.2)")
+    expected = schema.expected_variables(rotation=rotation, grain_fields=fields, stress=stress)
     names = {v.name for v in expected}
     absent = [v.name for v in expected if v.name not in variables]
     extra = sorted(n for n in variables if n not in names)

@@ -56,6 +56,8 @@ class RunLayout:
     grain_fields : tuple of str
         Per-grain series to store, a subset of `schema.GRAIN_FIELDS`. Normalised to schema
         order; ``omega`` is dropped when `rotation` is false.
+    stress : bool, default False
+        Whether the layer stresses and the base traction are stored (``output.stress``).
     chunk_records : int, default 16
         Time-chunk length of the per-grain and profile variables. Measured: 16-128 records a
         chunk keeps dask task counts low when reading, and uncompressed chunks stay readable
@@ -68,6 +70,7 @@ class RunLayout:
     rotation: bool
     grain_fields: tuple[str, ...] = ()
     chunk_records: int = 16
+    stress: bool = False
 
     def __post_init__(self):
         problems = [f"{name} = {getattr(self, name)!r} must be an integer >= 1"
@@ -85,11 +88,13 @@ class RunLayout:
         # Frozen dataclass: normalise through object.__setattr__ once, here.
         object.__setattr__(self, "grain_fields", fields)
         object.__setattr__(self, "rotation", bool(self.rotation))
+        object.__setattr__(self, "stress", bool(self.stress))
 
     @property
     def variables(self) -> list[schema.Var]:
         """Every variable a file of this layout holds."""
-        return schema.expected_variables(rotation=self.rotation, grain_fields=self.grain_fields)
+        return schema.expected_variables(rotation=self.rotation, grain_fields=self.grain_fields,
+                                         stress=self.stress)
 
     def size(self, dim: str) -> int | None:
         """Length of a dimension; None for the unlimited ones."""
@@ -141,7 +146,7 @@ class RunWriter:
         self._part_path = part_path
         self._final_path = pathlib.Path(os.fspath(part_path)[: -len(PART_SUFFIX)])
         self._records = {v.name: v for v in schema.record_variables(
-            rotation=layout.rotation, grain_fields=layout.grain_fields)}
+            rotation=layout.rotation, grain_fields=layout.grain_fields, stress=layout.stress)}
         self._static_written = static_written
         self._n_records = n_records
         self._last_time = float(ds[schema.TIME][n_records - 1]) if n_records else -np.inf
@@ -547,6 +552,7 @@ def _layout_of(ds: netCDF4.Dataset) -> RunLayout:
         rotation=bool(ds.getncattr("rotation")),
         grain_fields=tuple(f for f in schema.GRAIN_FIELDS if f in ds.variables),
         chunk_records=ds["vx_layer"].chunking()[0],
+        stress="stress_yy_layer" in ds.variables,
     )
 
 

@@ -10,7 +10,8 @@ needed) and the output (one record: observables, writer append and sync, per out
 interval). Every figure is the median of ``--repeats`` and the variants are timed
 interleaved in the same process, so the ratios hold on a shared, noisy machine even when
 the absolute times drift. "first kernels" rows drive the frozen kernels of
-scripts/baseline_kernels with the same engine and state.
+scripts/baseline_kernels with the same engine and state. The "stress" row is the base
+scene with ``output.stress = true`` (a stress sample every ``output.stress_stride`` steps).
 
 It also prints the assembly check of the force loop's block passes (packed square roots and
 divisions in the machine code) and what a call of the run loop costs with the kernels'
@@ -178,9 +179,10 @@ def main(argv=None):
                 ("b20 no rotation before", merge(norot, first), True),
                 ("b20 rotation no profiles", base, False),
                 ("b20 rotation global", merge(base, glob), False),
-                ("b20 no rotation global", merge(norot, glob), False)]
+                ("b20 no rotation global", merge(norot, glob), False),
+                ("b20 rotation stress", merge(base, {"output": {"stress": True}}), False)]
     if args.no_baseline:
-        variants = [variants[k] for k in (0, 1, 4, 5, 6)]
+        variants = [v for v in variants if not v[2]]
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         cases = [Case(name, data, Path(tmp), args.settle, args.develop, baseline=b,
@@ -226,6 +228,7 @@ def main(argv=None):
     by = {r[0]: r for r in rows}
     pairs = [("local rebuild criterion", name + " global", name)
              for name in ("b20 rotation", "b20 no rotation")]
+    pairs.append(("output.stress = true", "b20 rotation", "b20 rotation stress"))
     if not args.no_baseline:
         pairs += [("against first kernels", name + " before", name)
                   for name in ("b20 rotation", "b20 no rotation")]

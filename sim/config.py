@@ -131,6 +131,10 @@ class Output:
     layer_width: float = 1.0     # height of a profile layer
     profile_stride: int = 1      # accumulate layer profiles every this many steps
     grain_fields: tuple[str, ...] = GRAIN_FIELDS  # per-grain series to write
+    # layer stresses and the force on the base (sim.kernels.stress), sampled every
+    # stress_stride steps; off, a run computes and writes none of it
+    stress: bool = False
+    stress_stride: int = 10
 
 
 REBUILD_CRITERIA = ("local", "global")
@@ -522,6 +526,7 @@ def validate_scene(scene: Scene, problems: Problems | None = None, *, load=None)
     _range(p, "output.interval", o.interval, 1, 10**12)
     _range(p, "output.layer_width", o.layer_width, 0.01, 1000.0)
     _range(p, "output.profile_stride", o.profile_stride, 1, 10**9)
+    _range(p, "output.stress_stride", o.stress_stride, 1, 10**9)
     _range(p, "neighbor.skin", nb.skin, 0.01, 5.0)
     _range(p, "neighbor.sort_interval", nb.sort_interval, 0, 10**12)
     if nb.rebuild_criterion not in REBUILD_CRITERIA:

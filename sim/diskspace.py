@@ -39,7 +39,8 @@ def estimated_output_bytes(scene: Scene) -> int:
     n_base = scene.chute.n_base
     n_layers = max(int(math.ceil(scene.chute.height / o.layer_width)), 1)
     n_records = pr.steps // o.interval + 1 + (1 if pr.steps % o.interval else 0)
-    per_record = 8 * (n * len(scene.grain_fields) + n_layers * (5 if scene.rotating else 4) + 16)
+    n_profiles = (5 if scene.rotating else 4) + (7 if o.stress else 0)
+    per_record = 8 * (n * len(scene.grain_fields) + n_layers * n_profiles + 19)
     checkpoint = 8 * (40 * (n + n_base) + 5 * n_layers) + 64 * 1024
     return int(1.05 * n_records * per_record + 2 * checkpoint + 256 * 1024)
 
@@ -75,7 +76,7 @@ def check_room(files: RunFiles, layout, checkpoint_size: int, what: str, *,
                records_synced: int, checkpoint_records: int | None) -> None:
     """Raise OutputError before `what` if the next records and checkpoint would not fit on
     the disk or under the file size limit."""
-    n_profiles = 5 if layout.rotation else 4
+    n_profiles = (5 if layout.rotation else 4) + (7 if layout.stress else 0)
     # a new chunk of every per-record variable, the 1-D series' chunks, metadata
     chunk = 8 * layout.chunk_records * (layout.n_grain * len(layout.grain_fields)
                                         + layout.n_layer * n_profiles)

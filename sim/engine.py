@@ -23,6 +23,8 @@ from sim.kernels.layout import BLOCK, Cells, Grains, Pairs, Params, Serial, Spli
 from sim.kernels.neighbors import build_pairs, cell_width
 from sim.kernels.observe import max_overlap, surface_height
 from sim.kernels.parallel import build_pairs_parallel
+from sim.kernels.stress import (C_XX, C_XY, C_YX, C_YY, K_M, K_MVX, K_MVXVX, K_MVXVY, K_MVY,
+                                K_MVYVY, N_STRESS_SUMS)
 from sim.state import State, allocate_state
 
 # A grain may move at most this fraction of its radius in one step; beyond it the contact
@@ -41,6 +43,10 @@ INDEX = np.uint32
 SURFACE_COLUMN_WIDTH = 2.0
 # Threads beyond this share nothing more out (a grain's slab marks are bits of a uint64).
 MAX_THREADS = 64
+# The layer-stress variables of a record (datasets.schema), as take_stress names them.
+STRESS_LAYER_NAMES = ("stress_xx_layer", "stress_xy_layer", "stress_yx_layer", "stress_yy_layer",
+                      "kinetic_stress_xx_layer", "kinetic_stress_xy_layer",
+                      "kinetic_stress_yy_layer")
 _EMPTY = np.zeros(0)  # the angular arrays of a scene without rotation (never touched)
 
 
@@ -121,6 +127,12 @@ class Engine:
         self._layer_sums = np.zeros((n_blocks, self.n_layers, N_LAYER_SUMS))
         self._profile_steps = np.zeros(1, np.int64)
         self.accumulate_profiles = True
+        # stress samples (sim.kernels.stress), only where the scene asks for them
+        self.samples_stress = bool(scene.output.stress)
+        self._stress_sums = np.zeros((self.n_layers if self.samples_stress else 0,
+                                      N_STRESS_SUMS))
+        self._base_force = np.zeros(2)
+        self._stress_steps = np.zeros(1, np.int64)
         self._setup_parallel(scene.parallel.threads)
         # Storage order: the mobile grains are re-sorted into cell order every
         # neighbor.sort_interval steps (see _sort_grains); grain_order[k] is the grain id
@@ -304,11 +316,14 @@ class Engine:
                       float(self.gx), float(self.gy), float(pr.dt), float(sc.neighbor.skin),
                       self.small_radius, self.max_radius, MAX_STEP_FRACTION, self._deep2,
                       self._predict, float(self._inv_band_h), 1.0 / o.layer_width,
-                      self.n_layers if self.accumulate_profiles else 0, int(o.profile_stride))
+                      self.n_layers if self.accumulate_profiles else 0, int(o.profile_stride),
+                      int(o.stress_stride) if self.samples_stress and self.accumulate_profiles
+                      else 0)
 
     def _work(self) -> Work:
         return Work(self._layer_sums, self._band_parts, self._band_range, self._disp_range,
-                    self._block_status, self._profile_steps, self._diag)
+                    self._block_status, self._profile_steps, self._diag, self._stress_sums,
+                    self._base_force, self._stress_steps)
 
     @property
     def _pair_arrays(self):
@@ -436,6 +451,46 @@ class Engine:
                 out["omega_layer"] = sums[:, LAYER_OMEGA] / count
         self._layer_sums[:] = 0.0
         self._profile_steps[0] = 0
+        return out
+
+    def take_stress(self) -> dict[str, np.ndarray | float | int]:
+        """Layer stresses and the base traction from the samples since the last call (NaN
+        where there are none; a layer without grains has zero kinetic stress); resets the
+        sums. Cauchy stress, tension positive, sigma_ab the force along b per unit length
+        on a plane whose normal is a (so sigma_yx is the shear stress on a horizontal plane,
+        and -sigma_yy the normal pressure on it); reduced units, force per unit length."""
+        n = int(self._stress_steps[0])
+        if not n:
+            nan = np.full(self.n_layers, np.nan)
+            out = {name: nan for name in STRESS_LAYER_NAMES}
+            out.update(stress_steps=0, base_traction_x=math.nan, base_traction_y=math.nan)
+            return out
+        s = self._stress_sums / n
+        area = self.scene.output.layer_width * self.scene.chute.length
+        m = s[:, K_M]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            # fluctuations about the interval's mass-weighted layer mean velocity
+            mean_vx = np.where(m > 0, s[:, K_MVX] / m, 0.0)
+            mean_vy = np.where(m > 0, s[:, K_MVY] / m, 0.0)
+        kxx = -(s[:, K_MVXVX] - m * mean_vx * mean_vx) / area
+        kyy = -(s[:, K_MVYVY] - m * mean_vy * mean_vy) / area
+        kxy = -(s[:, K_MVXVY] - m * mean_vx * mean_vy) / area
+        out = {
+            "stress_steps": n,
+            "stress_xx_layer": kxx - s[:, C_XX] / area,
+            "stress_xy_layer": kxy - s[:, C_XY] / area,
+            "stress_yx_layer": kxy - s[:, C_YX] / area,
+            "stress_yy_layer": kyy - s[:, C_YY] / area,
+            "kinetic_stress_xx_layer": kxx,
+            "kinetic_stress_xy_layer": kxy,
+            "kinetic_stress_yy_layer": kyy,
+            # force of the grains on the base, per unit length of chute
+            "base_traction_x": float(self._base_force[0] / n / self.scene.chute.length),
+            "base_traction_y": float(self._base_force[1] / n / self.scene.chute.length),
+        }
+        self._stress_sums[:] = 0.0
+        self._base_force[:] = 0.0
+        self._stress_steps[0] = 0
         return out
 
     def unwrapped_x(self) -> np.ndarray:

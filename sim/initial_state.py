@@ -58,11 +58,12 @@ LOCKED = ("grains", "chute.length", "chute.base", "chute.base_diameter",
 # the saved contact forces).
 EXACT_FREE = (("name", None), ("seed", None), ("protocol", "beta_deg"), ("protocol", "steps"),
               ("protocol", "settle_steps"), ("protocol", "g"), ("protocol", "gravity"),
-              ("output", "grain_fields"), ("output", "interval"), ("output", "profile_stride"))
+              ("output", "grain_fields"), ("output", "interval"), ("output", "profile_stride"),
+              ("output", "stress"), ("output", "stress_stride"))
 # Entries that do not change settling: slopes whose scenes differ only in these share one
 # settled pile (sim.sweep).
 SETTLE_FREE = (("name", None), ("protocol", "beta_deg"), ("protocol", "steps"),
-               ("output", "grain_fields"))
+               ("output", "grain_fields"), ("output", "stress"), ("output", "stress_stride"))
 _STATE_FIELDS = ("x", "y", "vx", "vy")
 
 

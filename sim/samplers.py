@@ -51,4 +51,6 @@ def record_values(eng: Engine, scene: Scene, x_tilt: np.ndarray,
     for name in scene.grain_fields:
         values[name] = fields[name]
     values.update(eng.take_profiles())
+    if eng.samples_stress:
+        values.update(eng.take_stress())
     return values

@@ -208,7 +208,7 @@ class Simulation:
         self.start_note = note
         layout = RunLayout(n_grain=eng.state.n_mobile, n_layer=eng.n_layers,
                            n_base=eng.base_x.size, rotation=sc.rotating,
-                           grain_fields=sc.grain_fields)
+                           grain_fields=sc.grain_fields, stress=bool(sc.output.stress))
         self._phase = PHASE_INIT
         self._checkpoint()
         with self._writing("the dataset header"):

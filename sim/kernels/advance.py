@@ -13,6 +13,8 @@ One step (kick-drift-kick, the two-part leapfrog of Rapaport's book):
   4. f, tau = contact forces at the new positions, with the half-step velocities of 1.
   5. v += dt/2 (f/m + g), omega += dt/2 tau/I
   6. every ``profile_stride`` steps: add the grains to the layer sums
+Between 4 and 5, every ``stress_stride`` steps (scenes that ask for stresses), a stress
+sample from the forces of 4 (`sim.kernels.stress`).
 The damping forces see the velocity vd set in phase 1: v(t + dt/2) itself, or the second
 order estimate v(t + dt/2) + dt/2 a(t) of v(t + dt) (``predict``; see sim.kernels.integrate).
 Phases 5-6 of one step and phases 1-2 of the next run in one pass over the grains, block by
@@ -32,6 +34,7 @@ from sim.kernels.integrate import kick_drift
 from sim.kernels.neighbors import build_pairs, store_reference
 from sim.kernels.layout import Split
 from sim.kernels.parallel import build_pairs_parallel, forces_parallel, kick_drift_parallel
+from sim.kernels.stress import sample_stress
 from sim.kernels.status import (DEEP_OVERLAP, DIAG_DEFER_NEEDED, DIAG_GRAIN, DIAG_PAIRS_NEEDED,
                                 DIAG_PARTNER, DIAG_REBUILDS, DIAG_STATUS, DIAG_STEP, OK,
                                 PAIR_OVERFLOW)
@@ -161,6 +164,9 @@ def advance(law, g, pairs, cells, split, p, w, step0, n_steps, resume):
         deep = forces(law, g, pairs, split, p.deep2)
         if deep >= 0:
             return deep_overlap(w, pairs, deep, step0 + s, n_pairs), s
+        if p.stress_stride > 0 and (step0 + s + 1) % p.stress_stride == 0:
+            sample_stress(law, g, pairs, p, split.bufs[0], w.stress_sums, w.base_force)
+            w.n_stress_steps[0] += 1
         accumulate = p.n_layers > 0 and (step0 + s + 1) % p.profile_stride == 0
         more = s + 1 < n_steps
         st = kicks(law, g, p, w, split, True, more, accumulate, more)

@@ -49,21 +49,24 @@ Serial = namedtuple("Serial", Split._fields)
 
 # The scalars of one call. gx, gy: gravity (changes at the tilt); deep2: overlap bound
 # (r**2 < deep2 r_c**2 stops the run); inv_band_h: 1 / height of a rebuild band (0: one
-# band); predict: damping with the predicted v(t + dt) (else v(t + dt/2) itself).
+# band); predict: damping with the predicted v(t + dt) (else v(t + dt/2) itself);
+# stress_stride: steps between stress samples (0: none).
 Params = namedtuple("Params", [
     "period", "top", "use_top", "use_base", "gx", "gy", "dt", "skin", "small_radius",
     "max_radius", "max_step_fraction", "deep2", "predict", "inv_band_h", "inv_layer_width",
-    "n_layers", "profile_stride"])
+    "n_layers", "profile_stride", "stress_stride"])
 
 # Accumulators and scratch. layer_sums: (grain blocks, layers, N_LAYER_SUMS), the profile
 # sums of each block of GRAIN_BLOCK grains (summed over blocks when read, so the result does
 # not depend on the threads); band_parts: (threads, bands, 4) each thread's displacement
 # ranges since the build, band_range (bands, 4) all of them; disp_range: (2,) the half
 # range that decides the next rebuild; block_status: (threads, 2) each thread's drift
-# status and first bad grain; n_profile_steps: (1,); diag: `sim.kernels.status`.
+# status and first bad grain; n_profile_steps: (1,); diag: `sim.kernels.status`;
+# stress_sums (layers, N_STRESS_SUMS), base_force (2,), n_stress_steps (1,): the stress
+# samples (`sim.kernels.stress`; zero-size when the scene asks for none).
 Work = namedtuple("Work", [
     "layer_sums", "band_parts", "band_range", "disp_range", "block_status", "n_profile_steps",
-    "diag"])
+    "diag", "stress_sums", "base_force", "n_stress_steps"])
 
 # Grains per block of the kick and drift passes: blocks are what threads share out, and
 # each keeps its own layer sums.

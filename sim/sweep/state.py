@@ -42,8 +42,11 @@ def reuse_key(scene: Scene, trajectory: str | None = None) -> str:
     o = scene.output
     traj = trajectory or identity.trajectory_key(identity.scene_key(scene.to_json()),
                                                  seed=scene.seed)
-    text = json.dumps([traj, scene.protocol.steps, o.interval, o.layer_width, o.profile_stride,
-                       list(scene.grain_fields)])
+    fields = [traj, scene.protocol.steps, o.interval, o.layer_width, o.profile_stride,
+              list(scene.grain_fields)]
+    if o.stress:  # (files written before stresses existed keep their keys)
+        fields.append(["stress", o.stress_stride])
+    text = json.dumps(fields)
     return hashlib.sha256(text.encode()).hexdigest()[:identity.KEY_LENGTH]
 
 

@@ -55,9 +55,11 @@ def run_attrs(run_id: str = "run-0", **overrides) -> dict:
 
 
 def make_layout(*, rotation: bool = True, grain_fields=ALL_FIELDS, n_grain: int = 6,
-                n_layer: int = 4, n_base: int = 5, chunk_records: int = 16) -> RunLayout:
+                n_layer: int = 4, n_base: int = 5, chunk_records: int = 16,
+                stress: bool = False) -> RunLayout:
     return RunLayout(n_grain=n_grain, n_layer=n_layer, n_base=n_base, rotation=rotation,
-                     grain_fields=tuple(grain_fields), chunk_records=chunk_records)
+                     grain_fields=tuple(grain_fields), chunk_records=chunk_records,
+                     stress=stress)
 
 
 def static_data(layout: RunLayout, seed: int = 0) -> dict[str, np.ndarray]:
@@ -80,7 +82,7 @@ def record_data(layout: RunLayout, k: int, seed: int = 0) -> dict:
     rng = np.random.default_rng([seed, k])
     out: dict = {"time": 0.5 * k, "step": 500 * k}
     for var in schema.record_variables(rotation=layout.rotation,
-                                       grain_fields=layout.grain_fields):
+                                       grain_fields=layout.grain_fields, stress=layout.stress):
         shape = tuple(layout.size(d) for d in var.dims[1:])
         if np.dtype(var.dtype).kind == "i":
             out[var.name] = rng.integers(0, 1000, shape)

@@ -94,7 +94,7 @@ def test_the_writer_stores_the_key_of_the_scene(tmp_path):
     with open_runs(path) as ds:
         attrs = ds.attrs
     assert attrs["scene_key"] == identity.scene_key(run_attrs()["scene_json"])
-    assert attrs["schema_version"] == "1.1"
+    assert attrs["schema_version"] == schema.SCHEMA_VERSION
 
 
 def test_scene_parameters_become_section_keys():

@@ -160,3 +160,21 @@ def test_event_kinds_of_older_files_are_a_leading_part(tmp_path, run_file):
     with netCDF4.Dataset(run_file, "a") as nc:
         nc["event_kind"].flag_meanings = " ".join(reversed(kinds[:-1]))
     assert any("flag_meanings" in p for p in problems(run_file))
+
+
+def test_stress_variables_come_all_together_and_since_1_2(tmp_path):
+    path, data = write_run(tmp_path / "s.nc", make_layout(stress=True))
+    assert problems(path) == []
+    assert data["stress_yy_layer"].shape == (3, 4) and data["base_traction_x"].shape == (3,)
+    with xr.open_dataset(path) as ds:
+        attrs = ds["stress_yx_layer"].attrs
+    assert attrs["cell_methods"] == "time: mean layer: mean" and "Cauchy" in attrs["comment"]
+
+    def drop_one(ds):
+        return ds.drop_vars("kinetic_stress_xy_layer")
+
+    found = problems(_rewrite(path, tmp_path / "part.nc", drop_one))
+    assert "missing variables: kinetic_stress_xy_layer" in found
+    with netCDF4.Dataset(path, "a") as nc:
+        nc.schema_version = "1.1"
+    assert "stress variables in a schema 1.1 file (they came with 1.2)" in problems(path)

@@ -30,4 +30,4 @@ def cells(n: int, n_cells: int) -> Cells:
 def params(period, skin, small_radius, max_radius) -> Params:
     """What the pair-list build reads (the rest: the base scene's values)."""
     return Params(float(period), 40.0, True, True, 0.0, -10.0, 1e-3, float(skin),
-                  float(small_radius), float(max_radius), 0.2, 0.25, False, 0.0, 1.0, 0, 1)
+                  float(small_radius), float(max_radius), 0.2, 0.25, False, 0.0, 1.0, 0, 1, 0)

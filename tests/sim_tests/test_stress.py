@@ -1,0 +1,175 @@
+"""Layer stresses and base traction (output.stress): exact identities of one sample, the
+momentum balance of a static tilted pile, and what a scene without stresses leaves out.
+
+The identity behind the contact part: the force that the grains below a horizontal plane at
+height Y exert on those above it is the sum of the contact forces on the grains whose
+centre lies above Y (the forces among those cancel). Averaged over the heights Y of a
+layer, that method-of-planes traction must equal the layer's pair-virial stress with every
+branch vector split over the layers it crosses; it is computed here from the per-grain
+forces alone, without the pair list.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from sim_scenes import small_scene_data
+
+from sim.config import scene_from_dict
+from sim.engine import STRESS_LAYER_NAMES, Engine
+from sim.kernels.stress import (C_YX, C_YY, K_M, K_MVX, K_MVXVY, K_MVY, K_MVYVY,
+                                N_STRESS_SUMS, sample_stress)
+
+
+def _engine(beta: float, **output) -> Engine:
+    scene = scene_from_dict(small_scene_data(
+        output={"stress": True, "stress_stride": 10, **output},
+        protocol={"beta_deg": beta, "settle_steps": 3000}))
+    eng = Engine(scene)
+    eng.accumulate_profiles = False  # as a run settles: no profiles, no stress samples
+    eng.advance(3000)  # settle under vertical gravity
+    eng.accumulate_profiles = True
+    eng.set_gravity(tilted=True)
+    return eng
+
+
+def _one_sample(eng: Engine):
+    """Forces at the current positions, then one stress sample of them."""
+    eng._evaluate_forces()
+    p = eng._params()
+    sums = np.zeros((eng.n_layers, N_STRESS_SUMS))
+    base = np.zeros(2)
+    sample_stress(eng._law(), eng._grains(), eng._pairs(), p, np.zeros_like(eng._bufs[0]),
+                  sums, base)
+    return p, sums, base
+
+
+@pytest.fixture(scope="module")
+def flowing():
+    eng = _engine(24.0)
+    eng.advance(2000)  # flowing, far from any equilibrium
+    return eng
+
+
+def test_contact_stress_is_the_layer_average_of_the_method_of_planes_traction(flowing):
+    eng = flowing
+    p, sums, _ = _one_sample(eng)
+    s = eng.state
+    h = eng.scene.output.layer_width
+    lo = np.arange(eng.n_layers) * h
+    # share of each layer's heights Y below each grain's centre (grains above Y)
+    share = np.clip(s.y[:, None] - lo[None, :], 0.0, h)  # (grains incl. base disks, layers)
+    planes_x = share.T @ s.fx  # integral over the layer of the traction, times L
+    planes_y = share.T @ s.fy
+    assert np.abs(planes_y).max() > 10.0  # a loaded pile, not an empty check
+    np.testing.assert_allclose(sums[:, C_YX], planes_x, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(sums[:, C_YY], planes_y, rtol=1e-9, atol=1e-9)
+
+
+def test_kinetic_sums_use_the_full_step_velocity(flowing):
+    """The sample sees v(t - dt/2); the kinetic sums use v(t), the closing kick's value."""
+    eng = flowing
+    p, sums, _ = _one_sample(eng)
+    s = eng.state
+    m = s.n_mobile
+    v_x = s.vx[:m] + 0.5 * p.dt * (s.fx[:m] * s.inv_mass[:m] + p.gx)
+    v_y = s.vy[:m] + 0.5 * p.dt * (s.fy[:m] * s.inv_mass[:m] + p.gy)
+    layer = np.floor(s.y[:m] / eng.scene.output.layer_width).astype(int)
+    mass = 1.0 / s.inv_mass[:m]
+    for col, values in ((K_M, mass), (K_MVX, mass * v_x), (K_MVY, mass * v_y),
+                        (K_MVYVY, mass * v_y * v_y), (K_MVXVY, mass * v_x * v_y)):
+        expected = np.bincount(layer, weights=values, minlength=eng.n_layers)
+        np.testing.assert_allclose(sums[:, col], expected, rtol=1e-10, atol=1e-10)
+    assert sums[:, K_MVX].sum() > 10.0  # flowing downstream
+
+
+def test_base_traction_is_the_force_on_the_base_disks(flowing):
+    eng = flowing
+    _, _, base = _one_sample(eng)
+    s = eng.state
+    np.testing.assert_allclose(base, [s.fx[s.n_mobile:].sum(), s.fy[s.n_mobile:].sum()],
+                               rtol=1e-13)
+    assert abs(base[1]) > 100.0
+
+
+def test_steady_creeping_pile_carries_its_overburden():
+    """At a small slope the pile creeps slowly and steadily (the transverse force is
+    viscous below the Coulomb limit, so there is no static friction): steady and uniform
+    along the chute, every layer carries the weight above it, sigma_yx = W sin(beta),
+    -sigma_yy = W cos(beta), and the base the whole weight. W is taken from the grain
+    centres (each grain's weight at its centre, as the samples count it), averaged over the
+    layer's heights. Measured: within 0.5 % in every loaded layer and at the base."""
+    beta = 10.0
+    eng = _engine(beta)
+    eng.advance(3000)  # relax after the tilt
+    eng.take_stress()
+    s, sc = eng.state, eng.scene
+    m = s.n_mobile
+    speed = s.vx[:m].mean()
+    eng.advance(3000)
+    st = eng.take_stress()
+    assert st["stress_steps"] == 300
+    h, L, g = sc.output.layer_width, sc.chute.length, sc.protocol.g
+    assert 0.0 < speed < 1.0 and s.vx[:m].mean() == pytest.approx(speed, rel=0.1)  # steady
+    lo = np.arange(eng.n_layers) * h
+    share = np.clip(s.y[:m, None] - lo[None, :], 0.0, h) / h
+    weight = share.T @ (s.mass[:m] * g) / L  # mean over the layer of the weight above
+    b = math.radians(beta)
+    loaded = weight > 0.2 * weight.max()
+    assert loaded.sum() >= 5
+    np.testing.assert_allclose(st["stress_yx_layer"][loaded], weight[loaded] * math.sin(b),
+                               rtol=0.02, atol=0.02 * weight.max() * math.sin(b))
+    np.testing.assert_allclose(-st["stress_yy_layer"][loaded], weight[loaded] * math.cos(b),
+                               rtol=0.02, atol=0.01 * weight.max())
+    total = s.mass[:m].sum() * g / L
+    assert st["base_traction_x"] == pytest.approx(total * math.sin(b), rel=0.02)
+    assert st["base_traction_y"] == pytest.approx(-total * math.cos(b), rel=0.02)
+    # far above the pile: nothing
+    assert np.all(st["stress_yy_layer"][-3:] == 0.0)
+
+
+def test_a_scene_without_stress_samples_none():
+    eng = Engine(scene_from_dict(small_scene_data()))
+    assert not eng.samples_stress and eng._params().stress_stride == 0
+    assert eng._stress_sums.size == 0
+    eng.advance(200)
+    assert eng._stress_steps[0] == 0
+
+
+def test_take_stress_without_samples_is_nan_and_resets():
+    eng = _engine(0.0)
+    out = eng.take_stress()
+    assert out["stress_steps"] == 0 and math.isnan(out["base_traction_y"])
+    assert all(np.isnan(out[name]).all() for name in STRESS_LAYER_NAMES)
+    eng.advance(25)
+    out = eng.take_stress()
+    assert out["stress_steps"] == 2  # every 10th step of the run: steps 3010 and 3020
+    assert eng._stress_steps[0] == 0
+
+
+def test_a_run_with_output_stress_writes_valid_stress_variables(tmp_path):
+    """sim-run with output.stress: the variables, their CF attributes and values in a file
+    the validator accepts; the same scene without it has none of them."""
+    from datasets import open_run, schema
+    from datasets.validate import problems
+    from sim.cli import main
+    small = ["--set", "grains.n_small=60", "--set", "grains.n_large=2", "--set",
+             "chute.length=12", "--set", "chute.height=30", "--set",
+             "protocol.settle_steps=500", "--steps", "400", "--set", "output.interval=200",
+             "--quiet", "--set", "beta=10"]
+    names = [v.name for v in schema.VARIABLES if v.when == schema.STRESS]
+    with_stress, without = tmp_path / "s.nc", tmp_path / "n.nc"
+    assert main(["--out", str(with_stress), *small, "--set", "output.stress=true",
+                 "--set", "output.stress_stride=5"]) == 0
+    assert main(["--out", str(without), *small]) == 0
+    assert problems(with_stress) == [] and problems(without) == []
+    ds = open_run(with_stress)
+    assert set(names) <= set(ds.variables)
+    assert list(ds["stress_steps"].values) == [0, 40, 40]
+    syy = ds["stress_yy_layer"].values
+    assert np.isnan(syy[0]).all() and (syy[1:, :3] < 0).all()  # compressed at the bottom
+    assert ds["base_traction_y"].values[-1] < 0
+    assert "tension positive" in ds["stress_yy_layer"].attrs["comment"]
+    assert not set(names) & set(open_run(without).variables)
