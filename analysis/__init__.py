@@ -21,12 +21,14 @@ if not getattr(_datasets, "__chute_contract__", False):  # pragma: no cover - en
         "chute-segregation in its own virtual environment.")
 
 from analysis import windows
+from analysis.energy import energy_balance
 from analysis.ensemble import as_runs, group_rows, groups, mean_and_sem, over_runs
 from analysis.errors import AnalysisError
 from analysis.fits import fit_data, linear_fit, power_law, rise_rate, sqrt_law, verdict
 from analysis.plots import plot_curve, plot_fit, plot_profile, plot_scalar
 from analysis.profiles import layer_profile, per_run_profile, spin_profile, velocity_profile
 from analysis.render import animate, snapshot, snapshots
+from analysis.rheology import momentum_balance, mu_of_i, stress_profiles
 from analysis.segregation import (
     completion_time,
     flow_speed,
@@ -41,7 +43,8 @@ from analysis.segregation import (
 from datasets.reader import open_run, open_runs  # noqa: E402
 
 __all__ = [
-    "AnalysisError", "animate", "as_runs", "completion_time", "fit_data", "flow_speed",
+    "AnalysisError", "animate", "as_runs", "completion_time", "energy_balance", "fit_data",
+    "flow_speed", "momentum_balance", "mu_of_i", "stress_profiles",
     "group_rows", "groups", "height_vs_distance", "height_vs_time", "large_height",
     "layer_profile", "linear_fit", "mean_and_sem", "open_run", "open_runs", "over_runs",
     "per_run_profile", "plot_curve", "plot_fit", "plot_profile", "plot_scalar", "power_law",

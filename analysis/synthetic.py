@@ -326,14 +326,18 @@ class SyntheticRun:
         nan = np.full(z.shape, np.nan)
         zero = np.zeros(z.shape)
         weight = 10.0 * float(self.static()["mass"].sum()) / self.chute_length
+        energy = {"elastic_energy": 0.0, "gravity_potential_energy": 0.0}
         if not sampled:
             return {"stress_steps": 0, **{n: nan for n in _STRESS_LAYER}, "base_traction_x":
-                    np.nan, "base_traction_y": np.nan}
+                    np.nan, "base_traction_y": np.nan, "dissipated_normal": np.nan,
+                    "dissipated_viscous": np.nan, "dissipated_coulomb": np.nan, **energy}
         return {"stress_steps": 100, "stress_xx_layer": -w * math.cos(b),
                 "stress_xy_layer": w * math.sin(b), "stress_yx_layer": w * math.sin(b),
                 "stress_yy_layer": -w * math.cos(b), "kinetic_stress_xx_layer": zero,
                 "kinetic_stress_xy_layer": zero, "kinetic_stress_yy_layer": zero,
-                "base_traction_x": weight * math.sin(b), "base_traction_y": -weight * math.cos(b)}
+                "base_traction_x": weight * math.sin(b), "base_traction_y": -weight * math.cos(b),
+                "dissipated_normal": 0.0, "dissipated_viscous": 0.0, "dissipated_coulomb": 0.0,
+                **energy}
 
     def records(self) -> Iterator[dict]:
         """One dict per record: ``time``, ``step`` and every record variable of the layout."""

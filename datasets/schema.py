@@ -33,8 +33,10 @@ Versions (readers accept every 1.x file):
   machine says how in ``inexact_continuation``. Event kind ``extend``: the run was
   continued for more measured steps in the same file.
 - 1.2: a scene with ``output.stress = true`` adds the layer stresses
-  (``stress_xx_layer`` .. ``kinetic_stress_yy_layer``), ``stress_steps`` and the base
-  traction (``base_traction_x``, ``base_traction_y``); files without them are as in 1.1.
+  (``stress_xx_layer`` .. ``kinetic_stress_yy_layer``), ``stress_steps``, the base
+  traction (``base_traction_x``, ``base_traction_y``) and the energy budget
+  (``elastic_energy``, ``gravity_potential_energy``, ``dissipated_normal``,
+  ``dissipated_viscous``, ``dissipated_coulomb``); files without them are as in 1.1.
 """
 
 from __future__ import annotations
@@ -120,6 +122,12 @@ _KINETIC_COMMENT = (
     "minus the sum of m (v_a - <v_a>)(v_b - <v_b>) over the grains whose centre lies in the "
     "layer, over the layer area; <v> the layer's mass-weighted mean velocity over the "
     "interval; sampled as stress_yy_layer is"
+)
+_DISSIPATION_COMMENT = (
+    "the power the contact forces dissipate (gamma_n (v . rhat)**2; |F_t| |v_s| with the "
+    "transverse force below or at its Coulomb limit mu |f_n|), sampled every stress_stride-th "
+    "step and counted for stress_stride steps each; with the change of kinetic, rotational "
+    "and elastic energy it balances the work of gravity"
 )
 _BASE_COMMENT = (
     "sum of the contact forces on the fixed base disks over the chute length, mean over the "
@@ -217,6 +225,22 @@ VARIABLES: tuple[Var, ...] = (
     Var("base_traction_y", (TIME,), "f8",
         "upward force of the grains on the base per unit chute length", RECORD,
         when=STRESS, attrs={"cell_methods": "time: mean", "comment": _BASE_COMMENT}),
+    Var("elastic_energy", (TIME,), "f8", "elastic energy of all contacts", RECORD,
+        when=STRESS, attrs={"comment": "sum over the contacts of the contact law's potential "
+                                       "(zero at the contact distance), at the record"}),
+    Var("gravity_potential_energy", (TIME,), "f8",
+        "potential energy of the grains in the current gravity", RECORD, when=STRESS,
+        attrs={"comment": "-sum m g . r over the grains, r with x unwrapped, at the record; "
+                          "its decrease between records is the work of gravity"}),
+    Var("dissipated_normal", (TIME,), "f8",
+        "energy dissipated by the normal damping since the previous record", RECORD,
+        when=STRESS, attrs={"comment": _DISSIPATION_COMMENT}),
+    Var("dissipated_viscous", (TIME,), "f8",
+        "energy dissipated by the transverse force below its Coulomb limit since the "
+        "previous record", RECORD, when=STRESS, attrs={"comment": _DISSIPATION_COMMENT}),
+    Var("dissipated_coulomb", (TIME,), "f8",
+        "energy dissipated by Coulomb-limited sliding since the previous record", RECORD,
+        when=STRESS, attrs={"comment": _DISSIPATION_COMMENT}),
     # --- event log ------------------------------------------------------------------------
     Var("event_time", (EVENT,), "f8", "time of the event since the tilt", EVENT_ROLE),
     Var("event_step", (EVENT,), "i8", "integration step of the event", EVENT_ROLE, units=None),

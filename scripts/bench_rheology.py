@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from analysis import rheology
+from analysis import energy, rheology
 from datasets import open_runs
 from datasets.errors import RunFileError
 
@@ -65,13 +65,15 @@ def main(argv=None) -> int:
     ds = open_runs(paths)
     try:
         prof = rheology.stress_profiles(ds)
+        budget = energy.energy_balance(ds).compute()
     finally:
         ds.close()
     bal = rheology.momentum_balance(prof)
     fit = rheology.mu_of_i(prof)
     print(f"{'beta':>5s} {'wall s':>7s} {'n_bulk':>6s} {'mu_eff':>7s} {'tan b':>7s} "
           f"{'max|res| shear':>14s} {'max|res| p':>10s} {'max|dp|/p_base':>14s} "
-          f"{'base x/weight':>13s} {'base y/weight':>13s} {'mean v':>7s}")
+          f"{'base x/weight':>13s} {'base y/weight':>13s} {'mean v':>7s} {'max|energy res|':>15s} "
+          f"{'coulomb share':>13s}")
     for r in range(prof.sizes["run"]):
         sub, b = prof.isel(run=r), bal.isel(run=r)
         beta = float(sub["beta_deg"])
@@ -83,7 +85,9 @@ def main(argv=None) -> int:
               f"{float(b['max_balance_shear']):14.4f} {float(b['max_balance_pressure']):10.4f} "
               f"{dp[bulk].max() / p_base:14.4f} "
               f"{1 + float(b['base_balance_x']):13.4f} {1 + float(b['base_balance_y']):13.4f} "
-              f"{float(sub['vx'].where(sub['count'] > 0.5).mean()):7.2f}")
+              f"{float(sub['vx'].where(sub['count'] > 0.5).mean()):7.2f} "
+              f"{float(abs(budget['relative_residual'].isel(run=r)).max()):15.4f} "
+              f"{float(budget['dissipated_coulomb'].isel(run=r).sum() / budget['dissipated'].isel(run=r).sum()):13.3f}")
     print(f"\nmu(I): {fit['verdict'].item()}")
     if str(fit["verdict"].item()) == rheology.FITTED:
         print(f"  mu_s = {float(fit['mu_s']):.4f} ± {float(fit['mu_s_se']):.2g}, "

@@ -24,7 +24,7 @@ from sim.kernels.neighbors import build_pairs, cell_width
 from sim.kernels.observe import max_overlap, surface_height
 from sim.kernels.parallel import build_pairs_parallel
 from sim.kernels.stress import (C_XX, C_XY, C_YX, C_YY, K_M, K_MVX, K_MVXVX, K_MVXVY, K_MVY,
-                                K_MVYVY, N_STRESS_SUMS)
+                                K_MVYVY, N_STRESS_SUMS, elastic_energy)
 from sim.state import State, allocate_state
 
 # A grain may move at most this fraction of its radius in one step; beyond it the contact
@@ -132,6 +132,7 @@ class Engine:
         self._stress_sums = np.zeros((self.n_layers if self.samples_stress else 0,
                                       N_STRESS_SUMS))
         self._base_force = np.zeros(2)
+        self._dissipation = np.zeros(3)  # power summed over the samples (sim.kernels.stress)
         self._stress_steps = np.zeros(1, np.int64)
         self._setup_parallel(scene.parallel.threads)
         # Storage order: the mobile grains are re-sorted into cell order every
@@ -323,7 +324,7 @@ class Engine:
     def _work(self) -> Work:
         return Work(self._layer_sums, self._band_parts, self._band_range, self._disp_range,
                     self._block_status, self._profile_steps, self._diag, self._stress_sums,
-                    self._base_force, self._stress_steps)
+                    self._base_force, self._dissipation, self._stress_steps)
 
     @property
     def _pair_arrays(self):
@@ -460,10 +461,13 @@ class Engine:
         on a plane whose normal is a (so sigma_yx is the shear stress on a horizontal plane,
         and -sigma_yy the normal pressure on it); reduced units, force per unit length."""
         n = int(self._stress_steps[0])
+        energies = self.energies()
         if not n:
             nan = np.full(self.n_layers, np.nan)
             out = {name: nan for name in STRESS_LAYER_NAMES}
-            out.update(stress_steps=0, base_traction_x=math.nan, base_traction_y=math.nan)
+            out.update(stress_steps=0, base_traction_x=math.nan, base_traction_y=math.nan,
+                       dissipated_normal=math.nan, dissipated_viscous=math.nan,
+                       dissipated_coulomb=math.nan, **energies)
             return out
         s = self._stress_sums / n
         area = self.scene.output.layer_width * self.scene.chute.length
@@ -487,11 +491,29 @@ class Engine:
             # force of the grains on the base, per unit length of chute
             "base_traction_x": float(self._base_force[0] / n / self.scene.chute.length),
             "base_traction_y": float(self._base_force[1] / n / self.scene.chute.length),
+            **energies,
         }
+        # energy dissipated over the interval: each sample's power stands for stride steps
+        per_sample = self.scene.output.stress_stride * self.scene.protocol.dt
+        for k, name in enumerate(("dissipated_normal", "dissipated_viscous",
+                                  "dissipated_coulomb")):
+            out[name] = float(self._dissipation[k] * per_sample)
         self._stress_sums[:] = 0.0
         self._base_force[:] = 0.0
+        self._dissipation[:] = 0.0
         self._stress_steps[0] = 0
         return out
+
+    def energies(self) -> dict[str, float]:
+        """The contacts' elastic energy and the grains' potential energy in the current
+        gravity, -sum m g . r with r unwrapped, at the current positions."""
+        s = self.state
+        m = s.n_mobile
+        x = s.x[:m] + s.image_x[:m] * self.scene.chute.length
+        potential = -float((s.mass[:m] * (self.gx * x + self.gy * s.y[:m])).sum())
+        return {"elastic_energy": float(elastic_energy(self._law(), self._grains(),
+                                                       self._pairs())),
+                "gravity_potential_energy": potential}
 
     def unwrapped_x(self) -> np.ndarray:
         """Unwrapped x of the mobile grains, in grain-id order."""

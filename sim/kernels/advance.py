@@ -165,7 +165,8 @@ def advance(law, g, pairs, cells, split, p, w, step0, n_steps, resume):
         if deep >= 0:
             return deep_overlap(w, pairs, deep, step0 + s, n_pairs), s
         if p.stress_stride > 0 and (step0 + s + 1) % p.stress_stride == 0:
-            sample_stress(law, g, pairs, p, split.bufs[0], w.stress_sums, w.base_force)
+            sample_stress(law, g, pairs, p, split.bufs[0], w.stress_sums, w.base_force,
+                          w.dissipation)
             w.n_stress_steps[0] += 1
         accumulate = p.n_layers > 0 and (step0 + s + 1) % p.profile_stride == 0
         more = s + 1 < n_steps

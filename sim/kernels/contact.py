@@ -7,7 +7,8 @@ for each variant (with or without the transverse force): its parameter namedtupl
 ``VARIANTS`` entry with ``rotates`` (does it apply torques), ``n_out`` (rows of force terms
 a pair leaves in the block buffer), ``block`` (the law over a block of pairs), ``add_i``,
 ``add_j`` (add a pair's terms to its grains), ``scalar`` (None, or a plain loop over pairs
-that adds to the grains directly, for a law too cheap to gain from the block pass); and, for the whole law, ``N_CONSTANTS`` and
+that adds to the grains directly, for a law too cheap to gain from the block pass),
+``energy`` (a pair's elastic energy and the power its forces dissipate); and, for the whole law, ``N_CONSTANTS`` and
 ``pair_constants`` (what the pair-list build stores per pair), ``parameters`` (from the
 scene's [contact] section) and ``repulsion``, ``stiffness``, ``contact_stiffness`` (plain
 Python, for the dt check in `sim.stability`). Adding a law is that module, its line in
@@ -43,6 +44,11 @@ def add_j(law, g, src, t, stride, j):
 
 def rotates(law):
     """Whether the law applies torques (compile-time constant)."""
+
+
+def energy(law, g, pairs, k):
+    """Pair k: (in contact, elastic energy, power dissipated by normal damping, by viscous
+    and by Coulomb-limited transverse sliding)."""
 
 
 def has_scalar(law):
@@ -87,6 +93,12 @@ def _add_j(law, g, src, t, stride, j):
 def _rotates(law):
     value = law_module(law)[1].rotates
     return lambda law: value
+
+
+@overload(energy, inline="always")
+def _energy(law, g, pairs, k):
+    fn = law_module(law)[1].energy
+    return lambda law, g, pairs, k: fn(law, g, pairs, k)
 
 
 @overload(has_scalar, inline="always")

@@ -11,6 +11,8 @@ lists the laws):
 - the block pass: the law over a block of listed pairs, vectorised (`sim.kernels._jit.simd`),
   writing each pair's force terms into rows of a block buffer, and how those terms are
   added to the pair's two grains (`add_i`, `add_j`);
+- the pair's elastic energy and the power its forces dissipate (`frictional_energy`,
+  `frictionless_energy`), for the energy balance of runs with ``output.stress``;
 - the force and stiffness behind the stability limit on dt (`repulsion`, `stiffness`,
   `contact_stiffness`, used by `sim.stability`).
 
@@ -220,11 +222,65 @@ def frictionless_scalar(law, g, pairs, b0, m, deep2):
     return deep
 
 
+# --- energies, for the observers (sim.kernels.stress): not on the force loop's path -------
+
+@inline
+def elastic_energy(r2, sig2):
+    """The WCA potential of a contact, zero at r_c: 4 ((s/r)^12 - (s/r)^6) + 1."""
+    sr2 = sig2 / r2
+    sr6 = sr2 * sr2 * sr2
+    return 4.0 * sr6 * (sr6 - 1.0) + 1.0
+
+
+@inline
+def _separation(g, pairs, k):
+    i = pairs.i[k]
+    j = pairs.j[k]
+    dx = g.x[i] - g.x[j] + pairs.shift[k]
+    dy = g.y[i] - g.y[j]
+    return i, j, dx, dy, dx * dx + dy * dy
+
+
+@inline
+def frictional_energy(law, g, pairs, k):
+    """Pair k: (in contact, elastic energy, power dissipated by the normal damping, by the
+    transverse force below its Coulomb limit, and by Coulomb-limited sliding), with the
+    velocities the force loop damps with."""
+    i, j, dx, dy, r2 = _separation(g, pairs, k)
+    if not r2 < pairs.rc2[k]:
+        return False, 0.0, 0.0, 0.0, 0.0
+    r = math.sqrt(r2)
+    nx = dx / r
+    ny = dy / r
+    dvx = g.vdx[i] - g.vdx[j]
+    dvy = g.vdy[i] - g.vdy[j]
+    v_n = dvx * nx + dvy * ny
+    f_normal = repulsion_over_r(1.0 / r2, pairs.c[0][k]) * r - law.gamma_n * v_n
+    a_i = pairs.frac[k] * r
+    v_s = -dvx * ny + dvy * nx - (a_i * g.wd[i] + (r - a_i) * g.wd[j])
+    limit = law.mu * abs(f_normal)
+    viscous = law.gamma_s * abs(v_s)
+    p_t = min(limit, viscous) * abs(v_s)
+    coulomb = limit < viscous
+    return (True, elastic_energy(r2, pairs.c[0][k]), law.gamma_n * v_n * v_n,
+            0.0 if coulomb else p_t, p_t if coulomb else 0.0)
+
+
+@inline
+def frictionless_energy(law, g, pairs, k):
+    i, j, dx, dy, r2 = _separation(g, pairs, k)
+    if not r2 < pairs.rc2[k]:
+        return False, 0.0, 0.0, 0.0, 0.0
+    v_n = ((g.vdx[i] - g.vdx[j]) * dx + (g.vdy[i] - g.vdy[j]) * dy) / math.sqrt(r2)
+    return True, elastic_energy(r2, pairs.c[0][k]), law.gamma_n * v_n * v_n, 0.0, 0.0
+
+
 FRICTIONAL = SimpleNamespace(rotates=True, n_out=5, block=frictional_block,
-                             add_i=frictional_add_i, add_j=frictional_add_j, scalar=None)
+                             add_i=frictional_add_i, add_j=frictional_add_j, scalar=None,
+                             energy=frictional_energy)
 FRICTIONLESS = SimpleNamespace(rotates=False, n_out=2, block=frictionless_block,
                                add_i=frictionless_add_i, add_j=frictionless_add_j,
-                               scalar=frictionless_scalar)
+                               scalar=frictionless_scalar, energy=frictionless_energy)
 VARIANTS = {LJFrictional: FRICTIONAL, LJFrictionless: FRICTIONLESS}
 
 

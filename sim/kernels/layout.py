@@ -62,11 +62,11 @@ Params = namedtuple("Params", [
 # ranges since the build, band_range (bands, 4) all of them; disp_range: (2,) the half
 # range that decides the next rebuild; block_status: (threads, 2) each thread's drift
 # status and first bad grain; n_profile_steps: (1,); diag: `sim.kernels.status`;
-# stress_sums (layers, N_STRESS_SUMS), base_force (2,), n_stress_steps (1,): the stress
-# samples (`sim.kernels.stress`; zero-size when the scene asks for none).
+# stress_sums (layers, N_STRESS_SUMS), base_force (2,), dissipation (3,), n_stress_steps
+# (1,): the stress samples (`sim.kernels.stress`; zero-size when the scene asks for none).
 Work = namedtuple("Work", [
     "layer_sums", "band_parts", "band_range", "disp_range", "block_status", "n_profile_steps",
-    "diag", "stress_sums", "base_force", "n_stress_steps"])
+    "diag", "stress_sums", "base_force", "dissipation", "n_stress_steps"])
 
 # Grains per block of the kick and drift passes: blocks are what threads share out, and
 # each keeps its own layer sums.

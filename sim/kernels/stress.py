@@ -20,7 +20,10 @@ Per layer of height h (the profile layers) the sums are
   balance holds layer by layer (docs/model.md, "Stress").
 
 and the base's: the sum of the forces on the fixed base disks (which the force loop fills,
-their inverse mass being zero). `sim.engine.Engine.take_stress` turns the sums into stresses.
+their inverse mass being zero); and the power the contacts dissipate, split into normal
+damping, transverse force below its Coulomb limit and Coulomb-limited sliding (times
+stress_stride dt per sample: the energy dissipated over an interval). `elastic_energy`
+sums the contacts' elastic energy at a record. `sim.engine.Engine.take_stress` turns the sums into stresses.
 """
 
 import math
@@ -65,9 +68,11 @@ def add_branch(sums, y_i, y_j, dx, dy, fx, fy, inv_h, n_layers):
 
 
 @helper
-def sample_stress(law, g, pairs, p, buf, sums, base_force):
-    """Add one sample of the layer sums and of the base force (module doc). buf: a block
-    buffer (its contents are spent after the force pass)."""
+def sample_stress(law, g, pairs, p, buf, sums, base_force, dissipation):
+    """Add one sample of the layer sums, of the base force and of the power dissipated by
+    the contacts (dissipation: normal damping, viscous and Coulomb-limited transverse
+    sliding; `sim.kernels.contact.energy`) (module doc). buf: a block buffer (its contents
+    are spent after the force pass)."""
     inv_h, n_layers = p.inv_layer_width, p.n_layers
     half_dt = 0.5 * p.dt
     for i in range(g.n_mobile):
@@ -105,3 +110,19 @@ def sample_stress(law, g, pairs, p, buf, sums, base_force):
             dx = g.x[i] - g.x[j] + pairs.shift[k]
             dy = g.y[i] - g.y[j]
             add_branch(sums, g.y[i], g.y[j], dx, dy, fx, fy, inv_h, n_layers)
+            touching, _, p_n, p_v, p_c = contact.energy(law, g, pairs, np.uint64(k))
+            if touching:
+                dissipation[0] += p_n
+                dissipation[1] += p_v
+                dissipation[2] += p_c
+
+
+@helper
+def elastic_energy(law, g, pairs):
+    """The elastic energy of every contact of the pair list at the current positions."""
+    total = 0.0
+    for k in range(pairs.count[0]):
+        touching, u, _, _, _ = contact.energy(law, g, pairs, np.uint64(k))
+        if touching:
+            total += u
+    return total

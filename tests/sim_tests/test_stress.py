@@ -42,7 +42,7 @@ def _one_sample(eng: Engine):
     sums = np.zeros((eng.n_layers, N_STRESS_SUMS))
     base = np.zeros(2)
     sample_stress(eng._law(), eng._grains(), eng._pairs(), p, np.zeros_like(eng._bufs[0]),
-                  sums, base)
+                  sums, base, np.zeros(3))
     return p, sums, base
 
 
@@ -173,3 +173,71 @@ def test_a_run_with_output_stress_writes_valid_stress_variables(tmp_path):
     assert ds["base_traction_y"].values[-1] < 0
     assert "tension positive" in ds["stress_yy_layer"].attrs["comment"]
     assert not set(names) & set(open_run(without).variables)
+
+
+def test_elastic_energy_is_the_sum_of_the_contact_potentials(flowing):
+    eng = flowing
+    s = eng.state
+    n = int(eng._pairs().count[0])
+    i, j = eng._pair_i[:n].astype(int), eng._pair_j[:n].astype(int)
+    dx = s.x[i] - s.x[j] + eng._pair_shift[:n]
+    dy = s.y[i] - s.y[j]
+    r2 = dx * dx + dy * dy
+    touching = r2 < eng._pair_rc2[:n]
+    sr6 = (eng._pair_law[0, :n] / r2) ** 3  # sigma_ij**2 / r**2, cubed
+    expected = (4.0 * sr6 * (sr6 - 1.0) + 1.0)[touching].sum()
+    assert touching.sum() > 100
+    assert eng.energies()["elastic_energy"] == pytest.approx(expected, rel=1e-12)
+
+
+@pytest.mark.parametrize("stride, tolerance", [(1, 0.003), (10, 0.02)])
+def test_energy_budget_closes_between_records(tmp_path, stride, tolerance):
+    """Work of gravity = change of kinetic + rotational + elastic energy + dissipation, per
+    interval of 500 steps in a flow at beta = 24. Measured: within 0.12 % with a sample
+    every step (the integrator's own error), 1 % with one every 10 (the sampling)."""
+    from analysis.energy import energy_balance
+    from datasets import open_run
+    from sim.cli import main
+    out = tmp_path / "e.nc"
+    assert main(["--out", str(out), "--quiet", "--set", "grains.n_small=200", "--set",
+                 "grains.n_large=4", "--set", "chute.length=20", "--set", "chute.height=40",
+                 "--set", "protocol.settle_steps=3000", "--steps", "4000", "--set",
+                 "output.interval=500", "--set", "beta=24", "--set", "output.stress=true",
+                 "--set", f"output.stress_stride={stride}"]) == 0
+    ds = open_run(out)
+    budget = energy_balance(ds).compute()
+    rel = budget["relative_residual"].to_numpy().ravel()[1:]
+    assert rel.size == 8 and np.isfinite(rel).all()
+    assert np.abs(rel).max() < tolerance, rel
+    for part in ("dissipated_normal", "dissipated_viscous", "dissipated_coulomb"):
+        assert (budget[part].to_numpy().ravel()[1:] > 0).all(), part
+    assert (budget["work_gravity"].to_numpy().ravel()[1:] > 0).all()  # flowing downhill
+
+
+@pytest.mark.slow
+def test_steady_flow_at_24_degrees_carries_its_overburden(tmp_path):
+    """The base scene at beta = 24 to t = 100 (slow: about a minute): in every bulk layer
+    (above the bottom one, below the top two occupied ones) tau and p agree with the weight
+    above the layer within 8 % of the local value and 1 % of the pressure at the base, and
+    the base carries the weight within 1 %. Measured (t = 150, scripts/bench_rheology.py):
+    5.1 % in the highest bulk layer, at most 1.3 % below it, 0.41 % of the base pressure,
+    base traction 0.998 and 1.000 of the weight."""
+    from analysis import rheology
+    from datasets import open_run
+    from sim.cli import main
+    out = tmp_path / "b24.nc"
+    assert main(["--out", str(out), "--quiet", "--set", "beta=24", "--set",
+                 "output.stress=true", "--steps", "100000"]) == 0
+    ds = open_run(out)
+    prof = rheology.stress_profiles(ds).isel(run=0)
+    bal = rheology.momentum_balance(prof.expand_dims("run"))
+    bulk = prof["bulk"].to_numpy()
+    assert bulk.sum() >= 15
+    cos_b = math.cos(math.radians(24.0))
+    p_base = float(prof["w"][0]) * cos_b
+    dp = np.abs(prof["p"].to_numpy() - prof["w"].to_numpy() * cos_b)[bulk]
+    assert dp.max() < 0.01 * p_base
+    assert float(bal["max_balance_shear"].max()) < 0.08
+    assert float(bal["max_balance_pressure"].max()) < 0.08
+    assert abs(float(bal["base_balance_x"].max())) < 0.01
+    assert abs(float(bal["base_balance_y"].max())) < 0.01
