@@ -134,7 +134,7 @@ class Output:
     # layer stresses and the force on the base (sim.kernels.stress), sampled every
     # stress_stride steps; off, a run computes and writes none of it
     stress: bool = False
-    stress_stride: int = 10
+    stress_stride: int = 20
 
 
 REBUILD_CRITERIA = ("local", "global")

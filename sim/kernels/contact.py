@@ -46,9 +46,10 @@ def rotates(law):
     """Whether the law applies torques (compile-time constant)."""
 
 
-def energy(law, g, pairs, k):
-    """Pair k: (in contact, elastic energy, power dissipated by normal damping, by viscous
-    and by Coulomb-limited transverse sliding)."""
+def energy(law, dx, dy, r2, dvx, dvy, w_i, w_j, sig2, frac):
+    """A contact's (elastic energy, power dissipated by normal damping, by viscous and by
+    Coulomb-limited transverse sliding): separation, damping-velocity difference, damping
+    spins (0 for a law without rotation), sigma_ij**2, R_i / (R_i + R_j)."""
 
 
 def has_scalar(law):
@@ -96,9 +97,10 @@ def _rotates(law):
 
 
 @overload(energy, inline="always")
-def _energy(law, g, pairs, k):
+def _energy(law, dx, dy, r2, dvx, dvy, w_i, w_j, sig2, frac):
     fn = law_module(law)[1].energy
-    return lambda law, g, pairs, k: fn(law, g, pairs, k)
+    return lambda law, dx, dy, r2, dvx, dvy, w_i, w_j, sig2, frac: fn(
+        law, dx, dy, r2, dvx, dvy, w_i, w_j, sig2, frac)
 
 
 @overload(has_scalar, inline="always")

@@ -233,46 +233,29 @@ def elastic_energy(r2, sig2):
 
 
 @inline
-def _separation(g, pairs, k):
-    i = pairs.i[k]
-    j = pairs.j[k]
-    dx = g.x[i] - g.x[j] + pairs.shift[k]
-    dy = g.y[i] - g.y[j]
-    return i, j, dx, dy, dx * dx + dy * dy
-
-
-@inline
-def frictional_energy(law, g, pairs, k):
-    """Pair k: (in contact, elastic energy, power dissipated by the normal damping, by the
-    transverse force below its Coulomb limit, and by Coulomb-limited sliding), with the
-    velocities the force loop damps with."""
-    i, j, dx, dy, r2 = _separation(g, pairs, k)
-    if not r2 < pairs.rc2[k]:
-        return False, 0.0, 0.0, 0.0, 0.0
+def frictional_energy(law, dx, dy, r2, dvx, dvy, w_i, w_j, sig2, frac):
+    """One contact (r2 < r_c**2): (elastic energy, power dissipated by the normal damping,
+    by the transverse force below its Coulomb limit, and by Coulomb-limited sliding), with
+    the velocities the force loop damps with (dv = vd_i - vd_j, w the damping spins)."""
     r = math.sqrt(r2)
     nx = dx / r
     ny = dy / r
-    dvx = g.vdx[i] - g.vdx[j]
-    dvy = g.vdy[i] - g.vdy[j]
     v_n = dvx * nx + dvy * ny
-    f_normal = repulsion_over_r(1.0 / r2, pairs.c[0][k]) * r - law.gamma_n * v_n
-    a_i = pairs.frac[k] * r
-    v_s = -dvx * ny + dvy * nx - (a_i * g.wd[i] + (r - a_i) * g.wd[j])
+    f_normal = repulsion_over_r(1.0 / r2, sig2) * r - law.gamma_n * v_n
+    a_i = frac * r
+    v_s = -dvx * ny + dvy * nx - (a_i * w_i + (r - a_i) * w_j)
     limit = law.mu * abs(f_normal)
     viscous = law.gamma_s * abs(v_s)
     p_t = min(limit, viscous) * abs(v_s)
     coulomb = limit < viscous
-    return (True, elastic_energy(r2, pairs.c[0][k]), law.gamma_n * v_n * v_n,
-            0.0 if coulomb else p_t, p_t if coulomb else 0.0)
+    return (elastic_energy(r2, sig2), law.gamma_n * v_n * v_n, 0.0 if coulomb else p_t,
+            p_t if coulomb else 0.0)
 
 
 @inline
-def frictionless_energy(law, g, pairs, k):
-    i, j, dx, dy, r2 = _separation(g, pairs, k)
-    if not r2 < pairs.rc2[k]:
-        return False, 0.0, 0.0, 0.0, 0.0
-    v_n = ((g.vdx[i] - g.vdx[j]) * dx + (g.vdy[i] - g.vdy[j]) * dy) / math.sqrt(r2)
-    return True, elastic_energy(r2, pairs.c[0][k]), law.gamma_n * v_n * v_n, 0.0, 0.0
+def frictionless_energy(law, dx, dy, r2, dvx, dvy, w_i, w_j, sig2, frac):
+    v_n = (dvx * dx + dvy * dy) / math.sqrt(r2)
+    return elastic_energy(r2, sig2), law.gamma_n * v_n * v_n, 0.0, 0.0
 
 
 FRICTIONAL = SimpleNamespace(rotates=True, n_out=5, block=frictional_block,

@@ -46,25 +46,47 @@ def add_branch(sums, y_i, y_j, dx, dy, fx, fy, inv_h, n_layers):
     a = min(y_i, y_j) * inv_h  # height range, in layers
     b = max(y_i, y_j) * inv_h
     span = b - a
-    if span <= 1e-12:  # horizontal: the layer of its height
-        lo = int(math.floor(a))
-        hi = lo
-    else:
-        lo = int(math.floor(a))
-        hi = int(math.floor(b))
-    lo = max(lo, 0)
+    lo = max(int(math.floor(a)), 0)
+    hi = int(math.floor(b)) if span > 1e-12 else lo  # horizontal: the layer of its height
     hi = min(hi, n_layers - 1)
     for layer in range(lo, hi + 1):
-        if span <= 1e-12:
-            w = 1.0
-        else:
-            w = (min(b, layer + 1.0) - max(a, float(layer))) / span
-            if w <= 0.0:
-                continue
-        sums[layer, C_XX] += w * dx * fx
-        sums[layer, C_XY] += w * dx * fy
-        sums[layer, C_YX] += w * dy * fx
-        sums[layer, C_YY] += w * dy * fy
+        w = 1.0 if span <= 1e-12 else (min(b, layer + 1.0) - max(a, float(layer))) / span
+        if w > 0.0:
+            sums[layer, C_XX] += w * dx * fx
+            sums[layer, C_XY] += w * dx * fy
+            sums[layer, C_YX] += w * dy * fx
+            sums[layer, C_YY] += w * dy * fy
+
+
+@inline
+def pair_energy(law, g, pairs, k):
+    """Pair k's contact energies (`sim.kernels.contact.energy`): (in contact, elastic
+    energy, the three dissipated powers); zeros out of contact. g and pairs: tuples of
+    the arrays (`_grain_arrays`, `_pair_arrays`), bound before the loop that calls this."""
+    x, y, vdx, vdy, wd = g
+    pi, pj, shift, rc2, frac, sig2 = pairs
+    i = pi[k]
+    j = pj[k]
+    dx = x[i] - x[j] + shift[k]
+    dy = y[i] - y[j]
+    r2 = dx * dx + dy * dy
+    if not r2 < rc2[k]:
+        return False, 0.0, 0.0, 0.0, 0.0
+    w_i = wd[i] if contact.rotates(law) else 0.0
+    w_j = wd[j] if contact.rotates(law) else 0.0
+    u, p_n, p_v, p_c = contact.energy(law, dx, dy, r2, vdx[i] - vdx[j], vdy[i] - vdy[j],
+                                      w_i, w_j, sig2[k], frac[k])
+    return True, u, p_n, p_v, p_c
+
+
+@inline
+def _grain_arrays(g):
+    return g.x, g.y, g.vdx, g.vdy, g.wd
+
+
+@inline
+def _pair_arrays(pairs):
+    return pairs.i, pairs.j, pairs.shift, pairs.rc2, pairs.frac, pairs.c[0]
 
 
 @helper
@@ -75,54 +97,67 @@ def sample_stress(law, g, pairs, p, buf, sums, base_force, dissipation):
     are spent after the force pass)."""
     inv_h, n_layers = p.inv_layer_width, p.n_layers
     half_dt = 0.5 * p.dt
+    gx, gy = p.gx, p.gy
+    # arrays bound once, before the loops (a field read inside a loop costs a reference
+    # count update each time)
+    x, y, vx, vy, fx, fy, inv_mass = g.x, g.y, g.vx, g.vy, g.fx, g.fy, g.inv_mass
+    pi, pj, shift, frac, sig2 = pairs.i, pairs.j, pairs.shift, pairs.frac, pairs.c[0]
+    vdx, vdy, wd = g.vdx, g.vdy, g.wd
     for i in range(g.n_mobile):
-        y = g.y[i]
-        if y < 0.0:
+        yi = y[i]
+        if yi < 0.0:
             continue
-        layer = int(y * inv_h)
+        layer = int(yi * inv_h)
         if layer >= n_layers:
             continue
-        inv_m = g.inv_mass[i]
+        inv_m = inv_mass[i]
         m = 1.0 / inv_m
-        vx = g.vx[i] + half_dt * (g.fx[i] * inv_m + p.gx)
-        vy = g.vy[i] + half_dt * (g.fy[i] * inv_m + p.gy)
+        ux = vx[i] + half_dt * (fx[i] * inv_m + gx)
+        uy = vy[i] + half_dt * (fy[i] * inv_m + gy)
         sums[layer, K_M] += m
-        sums[layer, K_MVX] += m * vx
-        sums[layer, K_MVY] += m * vy
-        sums[layer, K_MVXVX] += m * vx * vx
-        sums[layer, K_MVYVY] += m * vy * vy
-        sums[layer, K_MVXVY] += m * vx * vy
-    for b in range(g.n_mobile, g.x.size):
-        base_force[0] += g.fx[b]
-        base_force[1] += g.fy[b]
+        sums[layer, K_MVX] += m * ux
+        sums[layer, K_MVY] += m * uy
+        sums[layer, K_MVXVX] += m * ux * ux
+        sums[layer, K_MVYVY] += m * uy * uy
+        sums[layer, K_MVXVY] += m * ux * uy
+    for b in range(g.n_mobile, x.size):
+        base_force[0] += fx[b]
+        base_force[1] += fy[b]
     n = pairs.count[0]
+    p_n = p_v = p_c = 0.0
     for b0 in range(0, n, BLOCK):
         m = min(BLOCK, n - b0)
         contact.block(law, g, pairs, np.uint64(b0), m, 0.0, buf)
         for t in range(m):
-            fx = buf[t]
-            fy = buf[BLOCK + t]
-            if fx == 0.0 and fy == 0.0:  # out of contact
+            f_x = buf[t]
+            f_y = buf[BLOCK + t]
+            if f_x == 0.0 and f_y == 0.0:  # out of contact
                 continue
-            k = b0 + t
-            i = pairs.i[k]
-            j = pairs.j[k]
-            dx = g.x[i] - g.x[j] + pairs.shift[k]
-            dy = g.y[i] - g.y[j]
-            add_branch(sums, g.y[i], g.y[j], dx, dy, fx, fy, inv_h, n_layers)
-            touching, _, p_n, p_v, p_c = contact.energy(law, g, pairs, np.uint64(k))
-            if touching:
-                dissipation[0] += p_n
-                dissipation[1] += p_v
-                dissipation[2] += p_c
+            k = np.uint64(b0 + t)
+            i = pi[k]
+            j = pj[k]
+            dx = x[i] - x[j] + shift[k]
+            dy = y[i] - y[j]
+            add_branch(sums, y[i], y[j], dx, dy, f_x, f_y, inv_h, n_layers)
+            w_i = wd[i] if contact.rotates(law) else 0.0
+            w_j = wd[j] if contact.rotates(law) else 0.0
+            _, e_n, e_v, e_c = contact.energy(law, dx, dy, dx * dx + dy * dy, vdx[i] - vdx[j],
+                                              vdy[i] - vdy[j], w_i, w_j, sig2[k], frac[k])
+            p_n += e_n
+            p_v += e_v
+            p_c += e_c
+    dissipation[0] += p_n
+    dissipation[1] += p_v
+    dissipation[2] += p_c
 
 
 @helper
 def elastic_energy(law, g, pairs):
     """The elastic energy of every contact of the pair list at the current positions."""
     total = 0.0
-    for k in range(pairs.count[0]):
-        touching, u, _, _, _ = contact.energy(law, g, pairs, np.uint64(k))
+    ga, pa = _grain_arrays(g), _pair_arrays(pairs)
+    for k in range(np.uint64(0), np.uint64(pairs.count[0])):
+        touching, u, _, _, _ = pair_energy(law, ga, pa, k)
         if touching:
             total += u
     return total

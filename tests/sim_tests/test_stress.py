@@ -190,11 +190,12 @@ def test_elastic_energy_is_the_sum_of_the_contact_potentials(flowing):
     assert eng.energies()["elastic_energy"] == pytest.approx(expected, rel=1e-12)
 
 
-@pytest.mark.parametrize("stride, tolerance", [(1, 0.003), (10, 0.02)])
+@pytest.mark.parametrize("stride, tolerance", [(1, 0.003), (20, 0.04)])
 def test_energy_budget_closes_between_records(tmp_path, stride, tolerance):
     """Work of gravity = change of kinetic + rotational + elastic energy + dissipation, per
     interval of 500 steps in a flow at beta = 24. Measured: within 0.12 % with a sample
-    every step (the integrator's own error), 1 % with one every 10 (the sampling)."""
+    every step (the integrator's own error); with the default one every 20 steps (the
+    sampling) 2.1 % in the first interval after the tilt, within 0.8 % after it."""
     from analysis.energy import energy_balance
     from datasets import open_run
     from sim.cli import main
