@@ -20,7 +20,9 @@ Sign conventions (docs/model.md): r_ij = r_i - r_j, rhat = r_ij / r,
 shat = (-rhat_y, rhat_x),
 angular velocity counter-clockwise positive, contact point a_i = r sigma_i/(sigma_i+sigma_j)
 from centre i. The arithmetic is that of the first scalar force loops, operation for
-operation (the same FMA contractions included), so trajectories are bit-identical to them.
+operation (the same FMA contractions included): from the same state a force evaluation
+gives their forces bit for bit. Trajectories part from theirs at the last bit within a few
+steps (a velocity's last bit in the kick pass; 1e-12 in the positions after 1000 steps).
 """
 
 import math
