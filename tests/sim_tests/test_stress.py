@@ -242,3 +242,26 @@ def test_steady_flow_at_24_degrees_carries_its_overburden(tmp_path):
     assert float(bal["max_balance_pressure"].max()) < 0.08
     assert abs(float(bal["base_balance_x"].max())) < 0.01
     assert abs(float(bal["base_balance_y"].max())) < 0.01
+
+
+def test_a_killed_run_with_stresses_resumes_to_the_uninterrupted_dataset(tmp_path):
+    """Stress sums, base force and dissipation are spent at every record, where checkpoints
+    are taken: a run killed mid-interval and resumed writes, bit for bit, the dataset of the
+    run that was never stopped, stresses and energies included."""
+    import signal
+
+    from kill_stress_module import load_kill_stress
+    ks = load_kill_stress()
+    args = [*ks.SCENE_ARGS, "--set", "output.stress=true", "--set", "beta=24"]
+    (tmp_path / "ref").mkdir()
+    ref, _ = ks.reference(tmp_path / "ref", scene_args=args)
+    out = tmp_path / "run.nc"  # killed halfway through an interval (records every 100 steps)
+    res = ks.run_with_fault(["--out", str(out), *args, "--checkpoint-every",
+                             str(ks.CHECKPOINT_EVERY), "-q"], "step@3050:KILL")
+    assert res.returncode == -signal.SIGKILL, res.stderr
+    res = ks.run_with_fault(["--resume", str(out), "-q"])
+    assert res.returncode == 0, res.stderr
+    assert ks.compare_runs(ref, out) == []
+    from datasets import open_run
+    ds = open_run(out)
+    assert float(ds["stress_steps"].max()) > 0 and np.isfinite(ds["elastic_energy"]).all()
