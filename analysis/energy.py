@@ -17,7 +17,7 @@ from datasets import schema
 
 TIME, RUN = schema.TIME, schema.RUN
 
-DISSIPATION = ("dissipated_normal", "dissipated_viscous", "dissipated_coulomb")
+DISSIPATION = schema.DISSIPATION_VARIABLES
 NEEDED = ("gravity_potential_energy", "elastic_energy", "kinetic_energy", *DISSIPATION,
           "stress_steps")
 

@@ -43,9 +43,6 @@ DT = 1e-3
 SETTLE_STEPS = 20_000
 
 
-_STRESS_LAYER = ("stress_xx_layer", "stress_xy_layer", "stress_yx_layer", "stress_yy_layer",
-                 "kinetic_stress_xx_layer", "kinetic_stress_xy_layer", "kinetic_stress_yy_layer")
-
 # Fields of SyntheticRun that plant the observables (the "physics" of a synthetic run).
 _PLANTED = ("surface", "shear_rate", "spin", "speed", "spinup_time", "alpha", "h0", "h_top",
             "rise_rate", "noise", "n_layer", "shear_length", "spin_base_peak",
@@ -328,9 +325,9 @@ class SyntheticRun:
         weight = 10.0 * float(self.static()["mass"].sum()) / self.chute_length
         energy = {"elastic_energy": 0.0, "gravity_potential_energy": 0.0}
         if not sampled:
-            return {"stress_steps": 0, **{n: nan for n in _STRESS_LAYER}, "base_traction_x":
-                    np.nan, "base_traction_y": np.nan, "dissipated_normal": np.nan,
-                    "dissipated_viscous": np.nan, "dissipated_coulomb": np.nan, **energy}
+            return {"stress_steps": 0, **{n: nan for n in schema.STRESS_LAYER_VARIABLES},
+                    **{n: np.nan for n in schema.DISSIPATION_VARIABLES},
+                    "base_traction_x": np.nan, "base_traction_y": np.nan, **energy}
         return {"stress_steps": 100, "stress_xx_layer": -w * math.cos(b),
                 "stress_xy_layer": w * math.sin(b), "stress_yx_layer": w * math.sin(b),
                 "stress_yy_layer": -w * math.cos(b), "kinetic_stress_xx_layer": zero,

@@ -252,6 +252,12 @@ VARIABLES: tuple[Var, ...] = (
 
 VARIABLES_BY_NAME = {v.name: v for v in VARIABLES}
 
+# The (time, layer) stress variables of a scene with output.stress, and its three
+# dissipation terms (normal damping, transverse force below and at its Coulomb limit).
+STRESS_LAYER_VARIABLES = tuple(v.name for v in VARIABLES
+                               if v.when == STRESS and v.dims == (TIME, LAYER))
+DISSIPATION_VARIABLES = ("dissipated_normal", "dissipated_viscous", "dissipated_coulomb")
+
 # Per-grain series a scene may ask for (output.grain_fields).
 GRAIN_FIELDS = ("x", "y", "vx", "vy", "omega")
 

@@ -12,6 +12,7 @@ import math
 import numba
 import numpy as np
 
+from datasets import schema
 from sim.build import InitialGrains, base_positions, initial_grains
 from sim.config import Scene, stability_dt_limit
 from sim.kernels import contact
@@ -43,10 +44,6 @@ INDEX = np.uint32
 SURFACE_COLUMN_WIDTH = 2.0
 # Threads beyond this share nothing more out (a grain's slab marks are bits of a uint64).
 MAX_THREADS = 64
-# The layer-stress variables of a record (datasets.schema), as take_stress names them.
-STRESS_LAYER_NAMES = ("stress_xx_layer", "stress_xy_layer", "stress_yx_layer", "stress_yy_layer",
-                      "kinetic_stress_xx_layer", "kinetic_stress_xy_layer",
-                      "kinetic_stress_yy_layer")
 _EMPTY = np.zeros(0)  # the angular arrays of a scene without rotation (never touched)
 
 
@@ -464,10 +461,10 @@ class Engine:
         energies = self.energies()
         if not n:
             nan = np.full(self.n_layers, np.nan)
-            out = {name: nan for name in STRESS_LAYER_NAMES}
+            out = {name: nan for name in schema.STRESS_LAYER_VARIABLES}
+            out.update({name: math.nan for name in schema.DISSIPATION_VARIABLES})
             out.update(stress_steps=0, base_traction_x=math.nan, base_traction_y=math.nan,
-                       dissipated_normal=math.nan, dissipated_viscous=math.nan,
-                       dissipated_coulomb=math.nan, **energies)
+                       **energies)
             return out
         s = self._stress_sums / n
         area = self.scene.output.layer_width * self.scene.chute.length
@@ -495,8 +492,7 @@ class Engine:
         }
         # energy dissipated over the interval: each sample's power stands for stride steps
         per_sample = self.scene.output.stress_stride * self.scene.protocol.dt
-        for k, name in enumerate(("dissipated_normal", "dissipated_viscous",
-                                  "dissipated_coulomb")):
+        for k, name in enumerate(schema.DISSIPATION_VARIABLES):
             out[name] = float(self._dissipation[k] * per_sample)
         self._stress_sums[:] = 0.0
         self._base_force[:] = 0.0

@@ -18,7 +18,8 @@ import pytest
 from sim_scenes import small_scene_data
 
 from sim.config import scene_from_dict
-from sim.engine import STRESS_LAYER_NAMES, Engine
+from datasets import schema
+from sim.engine import Engine
 from sim.kernels.stress import (C_YX, C_YY, K_M, K_MVX, K_MVXVY, K_MVY, K_MVYVY,
                                 N_STRESS_SUMS, sample_stress)
 
@@ -142,7 +143,7 @@ def test_take_stress_without_samples_is_nan_and_resets():
     eng = _engine(0.0)
     out = eng.take_stress()
     assert out["stress_steps"] == 0 and math.isnan(out["base_traction_y"])
-    assert all(np.isnan(out[name]).all() for name in STRESS_LAYER_NAMES)
+    assert all(np.isnan(out[name]).all() for name in schema.STRESS_LAYER_VARIABLES)
     eng.advance(25)
     out = eng.take_stress()
     assert out["stress_steps"] == 2  # every 10th step of the run: steps 3010 and 3020
@@ -152,7 +153,7 @@ def test_take_stress_without_samples_is_nan_and_resets():
 def test_a_run_with_output_stress_writes_valid_stress_variables(tmp_path):
     """sim-run with output.stress: the variables, their CF attributes and values in a file
     the validator accepts; the same scene without it has none of them."""
-    from datasets import open_run, schema
+    from datasets import open_run
     from datasets.validate import problems
     from sim.cli import main
     small = ["--set", "grains.n_small=60", "--set", "grains.n_large=2", "--set",
