@@ -112,6 +112,16 @@ def frictionless_pair(law, dx, dy, r2, dvx, dvy, sig2):
     return repulsion_over_r(inv_r2, sig2) - law.gamma_n * (dvx * dx + dvy * dy) * inv_r2
 
 
+@inline
+def separation(g, pairs, k):
+    """Pair k's grains i, j, the nearest-image separation r_i - r_j and its square."""
+    i = pairs.i[k]
+    j = pairs.j[k]
+    dx = g.x[i] - g.x[j] + pairs.shift[k]
+    dy = g.y[i] - g.y[j]
+    return i, j, dx, dy, dx * dx + dy * dy
+
+
 # Rows of the block buffer (row q holds field q of pairs b0 .. b0 + BLOCK - 1). A pair out of
 # contact (r >= r_c) gets zero force terms, so adding it changes nothing: the loop then has no
 # branch and vectorises (in contact or not is as unpredictable as a coin).
@@ -126,11 +136,7 @@ def frictional_block(law, g, pairs, b0, m, deep2, buf):
     sig2 = pairs.c[0]
     for t in range(m):
         k = b0 + np.uint64(t)
-        i = pairs.i[k]
-        j = pairs.j[k]
-        dx = g.x[i] - g.x[j] + pairs.shift[k]
-        dy = g.y[i] - g.y[j]
-        r2 = dx * dx + dy * dy
+        i, j, dx, dy, r2 = separation(g, pairs, k)
         rc2 = pairs.rc2[k]
         gx, gy, a_i, a_j, f_t = frictional_pair(law, dx, dy, r2, g.vdx[i] - g.vdx[j],
                                                 g.vdy[i] - g.vdy[j], g.wd[i], g.wd[j],
@@ -166,11 +172,7 @@ def frictionless_block(law, g, pairs, b0, m, deep2, buf):
     sig2 = pairs.c[0]
     for t in range(m):
         k = b0 + np.uint64(t)
-        i = pairs.i[k]
-        j = pairs.j[k]
-        dx = g.x[i] - g.x[j] + pairs.shift[k]
-        dy = g.y[i] - g.y[j]
-        r2 = dx * dx + dy * dy
+        i, j, dx, dy, r2 = separation(g, pairs, k)
         rc2 = pairs.rc2[k]
         f_over_r = frictionless_pair(law, dx, dy, r2, g.vdx[i] - g.vdx[j],
                                      g.vdy[i] - g.vdy[j], sig2[k])
@@ -203,11 +205,7 @@ def frictionless_scalar(law, g, pairs, b0, m, deep2):
     sig2 = pairs.c[0]
     for t in range(m):
         k = b0 + np.uint64(t)
-        i = pairs.i[k]
-        j = pairs.j[k]
-        dx = g.x[i] - g.x[j] + pairs.shift[k]
-        dy = g.y[i] - g.y[j]
-        r2 = dx * dx + dy * dy
+        i, j, dx, dy, r2 = separation(g, pairs, k)
         rc2 = pairs.rc2[k]
         if r2 < rc2:
             f = frictionless_pair(law, dx, dy, r2, g.vdx[i] - g.vdx[j],
