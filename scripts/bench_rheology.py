@@ -51,6 +51,11 @@ def run_slope(beta: float, steps: int, out: Path) -> tuple[float, float]:
     return beta, time.perf_counter() - t
 
 
+def coulomb_share(budget) -> float:
+    """Share of one run's dissipation that is Coulomb-limited sliding."""
+    return float(budget["dissipated_coulomb"].sum() / budget["dissipated"].sum())
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--betas", type=float, nargs="+", default=[20, 22, 24, 26, 28])
@@ -87,7 +92,7 @@ def main(argv=None) -> int:
               f"{1 + float(b['base_balance_x']):13.4f} {1 + float(b['base_balance_y']):13.4f} "
               f"{float(sub['vx'].where(sub['count'] > 0.5).mean()):7.2f} "
               f"{float(abs(budget['relative_residual'].isel(run=r)).max()):15.4f} "
-              f"{float(budget['dissipated_coulomb'].isel(run=r).sum() / budget['dissipated'].isel(run=r).sum()):13.3f}")
+              f"{coulomb_share(budget.isel(run=r)):13.3f}")
     print(f"\nmu(I): {fit['verdict'].item()}")
     if str(fit["verdict"].item()) == rheology.FITTED:
         print(f"  mu_s = {float(fit['mu_s']):.4f} ± {float(fit['mu_s_se']):.2g}, "

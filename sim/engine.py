@@ -302,7 +302,8 @@ class Engine:
         return Cells(self._cell_of, self._cell_start, self._cell_fill, self._cell_items)
 
     def _split(self) -> Split | Serial:
-        return (Split if self.parallel else Serial)(self._slab_col.size - 1, self._slab_col, self._slab_pair, self._col_pair,
+        return (Split if self.parallel else Serial)(
+                     self._slab_col.size - 1, self._slab_col, self._slab_pair, self._col_pair,
                      self._pair_flags, self._block_flags, self._defer if self.parallel else _EMPTY,
                      self._defer_base, self._defer_pair, self._grain_mask, self._bufs,
                      self._deep_out)
@@ -505,17 +506,21 @@ class Engine:
         gravity, -sum m g . r with r unwrapped, at the current positions."""
         s = self.state
         m = s.n_mobile
-        x = s.x[:m] + s.image_x[:m] * self.scene.chute.length
+        x = self._unwrapped_x_stored()
         potential = -float((s.mass[:m] * (self.gx * x + self.gy * s.y[:m])).sum())
         return {"elastic_energy": float(elastic_energy(self._law(), self._grains(),
                                                        self._pairs())),
                 "gravity_potential_energy": potential}
 
-    def unwrapped_x(self) -> np.ndarray:
-        """Unwrapped x of the mobile grains, in grain-id order."""
+    def _unwrapped_x_stored(self) -> np.ndarray:
+        """Unwrapped x of the mobile grains, in storage order."""
         s = self.state
         m = s.n_mobile
-        return self.in_grain_order(s.x[:m] + s.image_x[:m] * self.scene.chute.length)
+        return s.x[:m] + s.image_x[:m] * self.scene.chute.length
+
+    def unwrapped_x(self) -> np.ndarray:
+        """Unwrapped x of the mobile grains, in grain-id order."""
+        return self.in_grain_order(self._unwrapped_x_stored())
 
     def max_overlap(self) -> float:
         s = self.state

@@ -8,11 +8,11 @@ for each variant (with or without the transverse force): its parameter namedtupl
 a pair leaves in the block buffer), ``block`` (the law over a block of pairs), ``add_i``,
 ``add_j`` (add a pair's terms to its grains), ``scalar`` (None, or a plain loop over pairs
 that adds to the grains directly, for a law too cheap to gain from the block pass),
-``energy`` (a pair's elastic energy and the power its forces dissipate); and, for the whole law, ``N_CONSTANTS`` and
-``pair_constants`` (what the pair-list build stores per pair), ``parameters`` (from the
-scene's [contact] section) and ``repulsion``, ``stiffness``, ``contact_stiffness`` (plain
-Python, for the dt check in `sim.stability`). Adding a law is that module, its line in
-``LAWS`` below, and its scene key in `sim.config`.
+``energy`` (a pair's elastic energy and the power its forces dissipate); and, for the
+whole law, ``N_CONSTANTS`` and ``pair_constants`` (what the pair-list build stores per
+pair), ``parameters`` (from the scene's [contact] section) and ``repulsion``,
+``stiffness``, ``contact_stiffness`` (plain Python, for the dt check in `sim.stability`).
+Adding a law is that module, its line in ``LAWS`` below, and its scene key in `sim.config`.
 """
 
 from numba.extending import overload

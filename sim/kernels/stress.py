@@ -23,7 +23,8 @@ and the base's: the sum of the forces on the fixed base disks (which the force l
 their inverse mass being zero); and the power the contacts dissipate, split into normal
 damping, transverse force below its Coulomb limit and Coulomb-limited sliding (times
 stress_stride dt per sample: the energy dissipated over an interval). `elastic_energy`
-sums the contacts' elastic energy at a record. `sim.engine.Engine.take_stress` turns the sums into stresses.
+sums the contacts' elastic energy at a record. `sim.engine.Engine.take_stress` turns the
+sums into stresses.
 """
 
 import math
@@ -59,34 +60,14 @@ def add_branch(sums, y_i, y_j, dx, dy, fx, fy, inv_h, n_layers):
 
 
 @inline
-def pair_energy(law, g, pairs, k):
-    """Pair k's contact energies (`sim.kernels.contact.energy`): (in contact, elastic
-    energy, the three dissipated powers); zeros out of contact. g and pairs: tuples of
-    the arrays (`_grain_arrays`, `_pair_arrays`), bound before the loop that calls this."""
-    x, y, vdx, vdy, wd = g
-    pi, pj, shift, rc2, frac, sig2 = pairs
-    i = pi[k]
-    j = pj[k]
-    dx = x[i] - x[j] + shift[k]
-    dy = y[i] - y[j]
-    r2 = dx * dx + dy * dy
-    if not r2 < rc2[k]:
-        return False, 0.0, 0.0, 0.0, 0.0
+def contact_energy(law, vdx, vdy, wd, i, j, dx, dy, sig2, frac):
+    """A contact's (elastic energy, the three dissipated powers) through the law
+    (`sim.kernels.contact.energy`), from arrays bound before the caller's loop; wd is only
+    read by a law with rotation."""
     w_i = wd[i] if contact.rotates(law) else 0.0
     w_j = wd[j] if contact.rotates(law) else 0.0
-    u, p_n, p_v, p_c = contact.energy(law, dx, dy, r2, vdx[i] - vdx[j], vdy[i] - vdy[j],
-                                      w_i, w_j, sig2[k], frac[k])
-    return True, u, p_n, p_v, p_c
-
-
-@inline
-def _grain_arrays(g):
-    return g.x, g.y, g.vdx, g.vdy, g.wd
-
-
-@inline
-def _pair_arrays(pairs):
-    return pairs.i, pairs.j, pairs.shift, pairs.rc2, pairs.frac, pairs.c[0]
+    return contact.energy(law, dx, dy, dx * dx + dy * dy, vdx[i] - vdx[j], vdy[i] - vdy[j],
+                          w_i, w_j, sig2, frac)
 
 
 @helper
@@ -139,10 +120,8 @@ def sample_stress(law, g, pairs, p, buf, sums, base_force, dissipation):
             dx = x[i] - x[j] + shift[k]
             dy = y[i] - y[j]
             add_branch(sums, y[i], y[j], dx, dy, f_x, f_y, inv_h, n_layers)
-            w_i = wd[i] if contact.rotates(law) else 0.0
-            w_j = wd[j] if contact.rotates(law) else 0.0
-            _, e_n, e_v, e_c = contact.energy(law, dx, dy, dx * dx + dy * dy, vdx[i] - vdx[j],
-                                              vdy[i] - vdy[j], w_i, w_j, sig2[k], frac[k])
+            _, e_n, e_v, e_c = contact_energy(law, vdx, vdy, wd, i, j, dx, dy, sig2[k],
+                                              frac[k])
             p_n += e_n
             p_v += e_v
             p_c += e_c
@@ -154,10 +133,15 @@ def sample_stress(law, g, pairs, p, buf, sums, base_force, dissipation):
 @helper
 def elastic_energy(law, g, pairs):
     """The elastic energy of every contact of the pair list at the current positions."""
+    x, y, vdx, vdy, wd = g.x, g.y, g.vdx, g.vdy, g.wd
+    pi, pj, shift, rc2, frac, sig2 = (pairs.i, pairs.j, pairs.shift, pairs.rc2, pairs.frac,
+                                      pairs.c[0])
     total = 0.0
-    ga, pa = _grain_arrays(g), _pair_arrays(pairs)
     for k in range(np.uint64(0), np.uint64(pairs.count[0])):
-        touching, u, _, _, _ = pair_energy(law, ga, pa, k)
-        if touching:
-            total += u
+        i = pi[k]
+        j = pj[k]
+        dx = x[i] - x[j] + shift[k]
+        dy = y[i] - y[j]
+        if dx * dx + dy * dy < rc2[k]:
+            total += contact_energy(law, vdx, vdy, wd, i, j, dx, dy, sig2[k], frac[k])[0]
     return total
