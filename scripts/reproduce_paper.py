@@ -218,6 +218,20 @@ def measure(runs: dict, setting: str, notes: list[str]) -> list:
     return out
 
 
+def needed_groups(paper_claims: list, groups) -> dict[str, list[str]]:
+    """The figure groups the shifted slopes are needed for: those with a claim not
+    reproduced at the paper's parameters (not reproduced or inconclusive), each with the
+    keys of those claims. A group whose claims all hold at the paper's slopes is not rerun
+    at shifted ones (`--shifted all` reruns it)."""
+    ensemble = {k: ("beta" if on == "base" else on) for k, on in CLAIMS}
+    out: dict[str, list[str]] = {}
+    for c in paper_claims:
+        g = ensemble.get(c.key)
+        if g in groups and c.verdict != "reproduced":
+            out.setdefault(g, []).append(c.key)
+    return {g: out[g] for g in groups if g in out}
+
+
 # ---------------------------------------------------------------------------------------
 # the report
 # ---------------------------------------------------------------------------------------
@@ -300,13 +314,12 @@ def cost_table(cost: list[dict], analysis_s: float, total_s: float) -> list[str]
 
 def write_report(path: Path, mode: str, out: Path, runs: dict, made: dict, measured: dict,
                  cost: list[dict], notes: list[str], previous: dict, started: float,
-                 analysis_started: float):
+                 analysis_s: float, skipped: list[str]):
     from analysis import claims as cl
     from analysis import windows
 
     params = {s: parameters_text(runs[s], s) for s in measured}
     total_s = time.perf_counter() - started
-    analysis_s = time.perf_counter() - analysis_started
     lines = [f"# Reproduction report: Hirshfeld & Rapaport (1997), {mode} mode", "",
              f"Commit {_commit()}; runs in `{out.name}/`; written "
              f"{time.strftime('%Y-%m-%d %H:%M')} by `python scripts/reproduce_paper.py"
@@ -317,11 +330,24 @@ def write_report(path: Path, mode: str, out: Path, runs: dict, made: dict, measu
                   "below say nothing about the paper.", ""]
     shifted = ("at **slopes shifted by +8°** (the paper's base case β = 20 at 28, its "
                "Figs. 5/6 slope 17 at 25), where this model's large grains rise")
-    lines += [("Every claim of the paper is measured twice: at **the paper's parameters** "
-               f"and {shifted}." if "shifted" in measured else
-               "Every claim of the paper is measured at **the paper's parameters**; the "
-               f"second setting, {shifted}, was not run for this report "
-               "(`--settings shifted`).")
+    ensemble = {k: ("beta" if on == "base" else on) for k, on in CLAIMS}
+    if skipped:
+        why = (f"; the figure groups whose claims were all reproduced at the paper's "
+               f"parameters ({', '.join(skipped)}) were not rerun there (`--shifted all` "
+               f"reruns them)")
+    if "shifted" in measured and not skipped:
+        intro = f"Every claim of the paper is measured twice: at **the paper's parameters** and {shifted}."
+    elif "shifted" in measured:
+        intro = (f"Every claim of the paper is measured at **the paper's parameters**, and "
+                 f"{shifted}, for the claims not reproduced at the paper's parameters{why}.")
+    elif skipped:
+        intro = (f"Every claim of the paper is measured at **the paper's parameters**; the "
+                 f"second setting, {shifted}, was not needed{why}.")
+    else:
+        intro = ("Every claim of the paper is measured at **the paper's parameters**; the "
+                 f"second setting, {shifted}, was not run for this report "
+                 "(`--settings shifted`).")
+    lines += [intro
               + " Numbers are means over the runs of an ensemble ± the standard error of "
               "the mean over runs; every verdict is computed from the runs by the rule given "
               "for it (`analysis.claims`), with the windows and thresholds of "
@@ -335,8 +361,8 @@ def write_report(path: Path, mode: str, out: Path, runs: dict, made: dict, measu
     for k in keys:
         first = next(by_key[s][k] for s in measured if k in by_key[s])
         lines.append(f"| {_cell(first.claim)} | {first.figures} | " + " | ".join(
-            f"**{by_key[s][k].verdict}**" if k in by_key[s] else "not run" for s in measured)
-            + " |")
+            f"**{by_key[s][k].verdict}**" if k in by_key[s] else
+            "not needed" if ensemble[k] in skipped else "not run" for s in measured) + " |")
     lines.append("")
     for s in measured:
         counts = {v: sum(c.verdict == v for c in measured[s]) for v in cl.VERDICTS}
@@ -415,6 +441,9 @@ def main(argv=None) -> int:
                    help="figure groups (all by default)")
     p.add_argument("--settings", nargs="+", choices=SETTINGS, default=list(SETTINGS),
                    help="the paper's parameters, the shifted slopes, or both (default)")
+    p.add_argument("--shifted", choices=("needed", "all"), default="needed",
+                   help="run the shifted slopes only for the figure groups with a claim not "
+                   "reproduced at the paper's parameters (default), or for all of them")
     p.add_argument("--set", dest="overrides", action="append", default=[],
                    metavar="KEY=VALUE", help="override a scene value in every run (smoke "
                    "tests: e.g. --set protocol.steps=3000)")
@@ -428,20 +457,35 @@ def main(argv=None) -> int:
     out = args.runs or ROOT / "runs" / ("quick" if args.quick else "paper")
     report = args.report or ROOT / "results" / ("report_quick.md" if args.quick else
                                                 "report.md")
-    sweeps = load(args.only, args.settings, out, mode, parse_overrides(args.overrides),
-                  args.seeds)
-    cost = [] if args.no_run else run_all(sweeps, out, args.scheduler, args.workers)
-    analysis_started = time.perf_counter()
-    notes: list[str] = [f"{r['sweep']}: {len(r['failed'])} runs failed: "
-                        + "; ".join(r["failed"]) for r in cost if r["failed"]]
-    runs, made, measured = {}, {}, {}
-    for s in args.settings:
-        runs[s] = {g: open_group(out, sweeps[(g, s)].name) for g in args.only}
+    overrides = parse_overrides(args.overrides)
+    cost: list[dict] = []
+    notes: list[str] = []
+    runs, made, measured, groups = {}, {}, {}, {}
+    analysis_s = 0.0
+    # The paper's parameters first; the shifted slopes then for the groups that need them.
+    for s in SETTINGS:
+        if s not in args.settings:
+            continue
+        groups[s] = list(args.only)
+        if s == "shifted" and args.shifted == "needed" and "paper" in measured:
+            groups[s] = list(needed_groups(measured["paper"], args.only))
+            if not groups[s]:
+                continue
+        sweeps = load(groups[s], [s], out, mode, overrides, args.seeds)
+        if sweeps and not args.no_run:
+            rows = run_all(sweeps, out, args.scheduler, args.workers)
+            cost += rows
+            notes += [f"{r['sweep']}: {len(r['failed'])} runs failed: "
+                      + "; ".join(r["failed"]) for r in rows if r["failed"]]
+        t0 = time.perf_counter()
+        runs[s] = {g: open_group(out, sweeps[(g, s)].name) for g in groups[s]}
         made[s] = draw(runs[s], args.figures, s, notes)
         measured[s] = measure(runs[s], s, notes)
+        analysis_s += time.perf_counter() - t0
+    skipped = [g for g in args.only if "shifted" in groups and g not in groups["shifted"]]
     previous = previous_verdicts(report.with_suffix(".json"))
     write_report(report, mode, out, runs, made, measured, cost, notes, previous, started,
-                 analysis_started)
+                 analysis_s, skipped)
     for s in runs:
         for ds in runs[s].values():
             if ds is not None:
@@ -449,8 +493,8 @@ def main(argv=None) -> int:
     n_made = sum(len(m) for m in made.values())
     print(f"reproduce_paper: {n_made} figures in {args.figures}, report {report} "
           f"({time.perf_counter() - started:.0f} s)", file=sys.stderr)
-    expected = sum(len(FIGS_OF[g]) for g in args.only)
-    return 0 if all(len(made[s]) == expected for s in made) and not notes else 1
+    drawn_all = all(len(made[s]) == sum(len(FIGS_OF[g]) for g in groups[s]) for s in made)
+    return 0 if drawn_all and not notes else 1
 
 
 if __name__ == "__main__":

@@ -4,13 +4,24 @@ computed verdicts, with the cost of each sweep."""
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import subprocess
 import sys
 from pathlib import Path
 
+from analysis import claims as cl
+
 ROOT = Path(__file__).resolve().parents[2]
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("reproduce_paper",
+                                                  ROOT / "scripts" / "reproduce_paper.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
 
 
 def _run(tmp_path, *extra):
@@ -24,8 +35,27 @@ def _run(tmp_path, *extra):
     return res, figs, report
 
 
+def test_shifted_slopes_are_needed_only_where_a_paper_claim_is_not_reproduced():
+    rp = _script()
+
+    def claim(key, verdict):
+        return cl.Claim(key, key, "", verdict, "1", "rule")
+
+    every = [claim(k, cl.REPRODUCED) for k, _ in rp.CLAIMS]
+    assert rp.needed_groups(every, list(rp.GROUPS)) == {}
+    # one claim of the base case (measured on the beta sweep's runs) inconclusive, one of
+    # Fig. 10 not reproduced: those two groups need the shifted slopes, the others do not
+    mixed = [claim(c.key, cl.INCONCLUSIVE if c.key == "layer_height" else
+                   cl.NOT_REPRODUCED if c.key == "polydisperse_faster" else c.verdict)
+             for c in every]
+    assert rp.needed_groups(mixed, list(rp.GROUPS)) == {
+        "beta": ["layer_height"], "polydisperse": ["polydisperse_faster"]}
+    # a group left out of the call is never added
+    assert rp.needed_groups(mixed, ["beta", "single"]) == {"beta": ["layer_height"]}
+
+
 def test_reproduce_paper_quick_writes_both_settings_and_the_report(tmp_path):
-    res, figs, report = _run(tmp_path)
+    res, figs, report = _run(tmp_path, "--shifted", "all")
     assert res.returncode == 0, res.stderr[-3000:]
     for k in range(1, 14):
         for suffix in ("", "_shifted"):
@@ -49,9 +79,19 @@ def test_reproduce_paper_quick_writes_both_settings_and_the_report(tmp_path):
     cost = {r["sweep"]: r for r in doc["cost"]}
     assert cost["rotation"]["linked"] == 2 and cost["polydisperse"]["linked"] == 2
     assert all(r["steps"] > 0 and r["core_s"] > 0 for r in doc["cost"])
-    # a second call reuses every run
-    again, _, _ = _run(tmp_path, "--only", "beta", "rotation", "--settings", "paper")
+    # a second call reuses every run, and measures the shifted slopes only for the groups
+    # with a claim not reproduced at the paper's parameters
+    rp = _script()
+    again, _, _ = _run(tmp_path, "--only", "beta", "rotation")
     assert again.returncode == 0, again.stderr[-3000:]
     doc = json.loads(report.with_suffix(".json").read_text())
     assert sum(r["computed"] + r["piles"] for r in doc["cost"]) == 0
-    assert "What changed since the previous report" in report.read_text()
+    text = report.read_text()
+    assert "What changed since the previous report" in text
+    paper = [cl.Claim(**{k: v for k, v in c.items() if k != "setting"})
+             for c in doc["claims"] if c["setting"] == "paper"]
+    needed = rp.needed_groups(paper, ["beta", "rotation"])
+    group = {k: ("beta" if on == "base" else on) for k, on in rp.CLAIMS}
+    shifted = {c["key"] for c in doc["claims"] if c["setting"] == "shifted"}
+    assert shifted == {c.key for c in paper if group[c.key] in needed}
+    assert ("not needed" in text) == (len(needed) < 2)
