@@ -245,6 +245,7 @@ def mu_of_i(prof: xr.Dataset) -> xr.Dataset:
     """
     from scipy.optimize import curve_fit
 
+    others = _differ_besides_slope(prof)
     i = prof["inertial_number"].to_numpy().ravel()
     mu = prof["mu_eff"].to_numpy().ravel()
     ok = np.isfinite(i) & np.isfinite(mu) & (i > 0)
@@ -252,7 +253,11 @@ def mu_of_i(prof: xr.Dataset) -> xr.Dataset:
     nan = math.nan
     params = dict(mu_s=nan, mu_2=nan, i_0=nan, mu_s_se=nan, mu_2_se=nan, i_0_se=nan, rms=nan)
     verdict = FITTED
-    if i.size < MIN_POINTS:
+    if others:
+        verdict = (f"{FIT_DOES_NOT_APPLY}: the runs differ in {', '.join(others)} besides "
+                   f"the slope (one mu(I) curve is fitted to the runs of one scene at several "
+                   f"slopes: select them, e.g. by that parameter)")
+    elif i.size < MIN_POINTS:
         verdict = f"{FIT_DOES_NOT_APPLY}: {i.size} bulk points (needs {MIN_POINTS})"
     elif i.max() / i.min() < MIN_I_RATIO:
         verdict = (f"{FIT_DOES_NOT_APPLY}: I spans only {i.min():.3g} .. {i.max():.3g} "
@@ -288,6 +293,15 @@ def mu_of_i(prof: xr.Dataset) -> xr.Dataset:
                  "errors": "from the least-squares covariance scaled by the residual "
                            "scatter; points of one run are correlated: lower bounds"}
     return out
+
+
+def _differ_besides_slope(prof: xr.Dataset) -> list[str]:
+    """The scene parameters other than the slope whose value differs between the runs."""
+    if RUN not in prof.dims or prof.sizes[RUN] < 2:
+        return []
+    names = ens.differing_parameters(prof, [[r] for r in range(prof.sizes[RUN])])
+    slope = {"beta", "beta_deg", "protocol.beta_deg"}
+    return [n for n in names if n not in slope and ens.SHORT_PATHS.get(n, n) not in slope]
 
 
 def _run_param(runs: xr.Dataset, name: str) -> np.ndarray:

@@ -76,6 +76,20 @@ def test_one_slope_does_not_make_a_mu_of_i_curve(profiles):
     assert math.isnan(float(fit["mu_s"]))
 
 
+def test_mu_of_i_refuses_runs_that_differ_besides_the_slope(slope_runs, tmp_path):
+    # the same slopes plus one run of another scene (larger large grains): fitting one
+    # curve through both scenes would be a silent mix; the verdict names the parameter
+    other = syn.write_runs(tmp_path, [_run(26.0, d_large=3.0)])
+    ds = open_runs(slope_runs + other)
+    try:
+        fit = rheology.mu_of_i(rheology.stress_profiles(ds))
+    finally:
+        ds.close()
+    verdict = str(fit["verdict"].item())
+    assert verdict.startswith(rheology.FIT_DOES_NOT_APPLY) and "d_large" in verdict
+    assert "besides the slope" in verdict and math.isnan(float(fit["mu_s"]))
+
+
 def test_runs_without_stresses_are_refused_naming_the_option(tmp_path):
     path = syn.SyntheticRun(beta_deg=24.0, n_time=5, t_end=40.0).write(tmp_path / "n.nc")
     ds = open_runs([path])

@@ -171,6 +171,22 @@ def test_stale_file_of_another_scene_is_moved_aside(tmp_path):
     assert Path(path + ".stale").exists() and not Path(path).exists()
 
 
+def test_a_run_queued_when_the_sweep_stops_does_not_start(tmp_path, monkeypatch):
+    from sim.sweep import task
+
+    monkeypatch.setattr(task, "_stop_asked", lambda name: name == "stop-event")
+    import sim.simulation
+
+    def no_simulation(*a, **k):
+        raise AssertionError("a queued run was started")
+
+    monkeypatch.setattr(sim.simulation, "Simulation", no_simulation)
+    run = load_sweep(tiny_spec(seeds=1, grid={"beta": [20.0]}), tmp_path).runs[0]
+    result = execute_run(run, "stop-event")
+    assert result["status"] == "interrupted" and result["reason"].startswith("not started")
+    assert not Path(run.path).exists() and not list(Path(run.path).parent.glob("*"))
+
+
 # --- the command line: interrupt and restart ------------------------------------------------
 
 def _env():
@@ -182,10 +198,12 @@ def _env():
 def test_cli_interrupt_then_restart_finishes_without_redoing(tmp_path):
     """Deterministic (sim.faults): the long runs hold at step 1000 until they are asked to
     stop, and the client interrupts itself (SIGINT) once the second run has finished, so
-    that some runs are complete and the others in progress or not started, every time."""
+    that some runs are complete and the others in progress or not started, every time. The
+    runs still queued at the stop do not start: they leave no file."""
     spec = tiny_spec(name="intr", seeds=2, grid={"beta": [22.0]}, settle_once=False,
                      variants=[{"name": "short", "set": {"protocol": {"steps": 200}}},
-                               {"name": "long", "set": {"protocol": {"steps": 2000}}}])
+                               {"name": "long", "set": {"protocol": {"steps": 2000}}},
+                               {"name": "queued", "set": {"protocol": {"steps": 2000}}}])
     path = write_toml(tmp_path / "intr.toml", spec)
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "sim.sweep_cli", str(path), "--out", str(out),
@@ -197,13 +215,16 @@ def test_cli_interrupt_then_restart_finishes_without_redoing(tmp_path):
     sweep = load_sweep(path, out)
     states = {r.label: file_state(r.path, r.key)[0] for r in sweep.runs}
     short = {k: v for k, v in states.items() if k.startswith("short")}
-    long = {k: v for k, v in states.items() if k.startswith("long")}
+    long = {k: v for k, v in states.items() if not k.startswith("short")}
     assert set(short.values()) == {"complete"}, states
     assert "complete" not in long.values(), states  # they held until the stop
     assert set(long.values()) <= {"interrupted", "missing"}, states
     assert "interrupted" in long.values(), states
     done_before = {r.path: (os.stat(r.path).st_ino, os.stat(r.path).st_mtime_ns)
                    for r in sweep.runs if states[r.label] == "complete"}
+    # two workers: at most two runs were in progress; the others never started (no file)
+    assert sum(v == "interrupted" for v in long.values()) <= 2, states
+    assert "missing" in long.values(), states
 
     again = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=180)
     assert again.returncode == 0, again.stderr
