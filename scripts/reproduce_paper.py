@@ -149,9 +149,12 @@ def open_completed(files: list[str]):
 
     if not files:
         return None
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         ds = analysis.open_runs(files, skip_bad=True)
+    # what the open said (files skipped, duplicates counted once), once each, in one line
+    for text in dict.fromkeys(" ".join(str(w.message).split()) for w in caught):
+        print(f"{Path(sys.argv[0]).stem}: opening {len(files)} runs: {text}", file=sys.stderr)
     keep = np.flatnonzero(ds["run_status"].to_numpy() == "completed")
     if keep.size == 0:
         ds.close()

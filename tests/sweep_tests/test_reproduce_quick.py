@@ -95,3 +95,19 @@ def test_reproduce_paper_quick_writes_both_settings_and_the_report(tmp_path):
     shifted = {c["key"] for c in doc["claims"] if c["setting"] == "shifted"}
     assert shifted == {c.key for c in paper if group[c.key] in needed}
     assert ("not needed" in text) == (len(needed) < 2)
+
+
+def test_opening_runs_says_what_it_skipped(tmp_path, capsys):
+    from analysis import synthetic as syn
+
+    rp = _script()
+    good = syn.write_runs(tmp_path, syn.ensemble(2, n_time=5, t_end=40.0))
+    bad = tmp_path / "broken.nc"
+    bad.write_bytes(b"not a netCDF file")
+    ds = rp.open_completed([str(p) for p in good] + [str(bad)])
+    try:
+        assert ds.sizes["run"] == 2
+    finally:
+        ds.close()
+    err = capsys.readouterr().err
+    assert "opening 3 runs:" in err and "broken.nc" in err
