@@ -31,7 +31,11 @@ from sim.kernels._jit import helper, inline
 from sim.kernels.layout import BLOCK
 
 
-@inline
+# The two scatters are compiled functions of their own, called once a block, not inlined
+# into `pair_forces`: Numba's inliner copies the grain and pair structures into the inlined
+# body, and the reference counts of their 26 arrays were then updated around every block
+# (measured: the force loop of the base scene with rotation 11 % slower; same bits).
+@helper
 def add_block(law, g, pairs, b0, m, buf):
     """Add the terms of pairs b0 <= k < b0 + m (columns of buf) to their grains, in list
     order."""
@@ -41,7 +45,7 @@ def add_block(law, g, pairs, b0, m, buf):
         contact.add_j(law, g, buf, t, BLOCK, pairs.j[k])
 
 
-@inline
+@helper
 def add_block_flagged(law, g, pairs, flags, b0, m, buf, defer, slot):
     """`add_block` for a block holding flagged pairs: a flagged pair's terms go to the next
     slot of defer instead, for its flagged grain(s). Returns the next free slot."""
