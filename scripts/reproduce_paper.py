@@ -57,6 +57,9 @@ CLAIMS = (("layer_height", "base"), ("rise_to_surface", "beta"),
           ("single_grain_faster", "single"), ("velocity_profile_shape", "beta"),
           ("spin_profile_shape", "beta"))
 
+#: The figure group whose runs each claim is measured on (the base case: the beta sweep's).
+GROUP_OF_CLAIM = {k: ("beta" if on == "base" else on) for k, on in CLAIMS}
+
 #: The first reproduction's claims (its report.json had no keys): claim text -> key.
 FIRST_REPRODUCTION = {
     "Steady flowing layer about 30 high (base case)": "layer_height",
@@ -226,10 +229,9 @@ def needed_groups(paper_claims: list, groups) -> dict[str, list[str]]:
     reproduced at the paper's parameters (not reproduced or inconclusive), each with the
     keys of those claims. A group whose claims all hold at the paper's slopes is not rerun
     at shifted ones (`--shifted all` reruns it)."""
-    ensemble = {k: ("beta" if on == "base" else on) for k, on in CLAIMS}
     out: dict[str, list[str]] = {}
     for c in paper_claims:
-        g = ensemble.get(c.key)
+        g = GROUP_OF_CLAIM.get(c.key)
         if g in groups and c.verdict != "reproduced":
             out.setdefault(g, []).append(c.key)
     return {g: out[g] for g in groups if g in out}
@@ -333,13 +335,13 @@ def write_report(path: Path, mode: str, out: Path, runs: dict, made: dict, measu
                   "below say nothing about the paper.", ""]
     shifted = ("at **slopes shifted by +8°** (the paper's base case β = 20 at 28, its "
                "Figs. 5/6 slope 17 at 25), where this model's large grains rise")
-    ensemble = {k: ("beta" if on == "base" else on) for k, on in CLAIMS}
     if skipped:
         why = (f"; the figure groups whose claims were all reproduced at the paper's "
                f"parameters ({', '.join(skipped)}) were not rerun there (`--shifted all` "
                f"reruns them)")
     if "shifted" in measured and not skipped:
-        intro = f"Every claim of the paper is measured twice: at **the paper's parameters** and {shifted}."
+        intro = ("Every claim of the paper is measured twice: at **the paper's parameters** "
+                 f"and {shifted}.")
     elif "shifted" in measured:
         intro = (f"Every claim of the paper is measured at **the paper's parameters**, and "
                  f"{shifted}, for the claims not reproduced at the paper's parameters{why}.")
@@ -365,7 +367,7 @@ def write_report(path: Path, mode: str, out: Path, runs: dict, made: dict, measu
         first = next(by_key[s][k] for s in measured if k in by_key[s])
         lines.append(f"| {_cell(first.claim)} | {first.figures} | " + " | ".join(
             f"**{by_key[s][k].verdict}**" if k in by_key[s] else
-            "not needed" if ensemble[k] in skipped else "not run" for s in measured) + " |")
+            "not needed" if GROUP_OF_CLAIM[k] in skipped else "not run" for s in measured) + " |")
     lines.append("")
     for s in measured:
         counts = {v: sum(c.verdict == v for c in measured[s]) for v in cl.VERDICTS}

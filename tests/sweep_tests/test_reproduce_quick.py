@@ -91,9 +91,8 @@ def test_reproduce_paper_quick_writes_both_settings_and_the_report(tmp_path):
     paper = [cl.Claim(**{k: v for k, v in c.items() if k != "setting"})
              for c in doc["claims"] if c["setting"] == "paper"]
     needed = rp.needed_groups(paper, ["beta", "rotation"])
-    group = {k: ("beta" if on == "base" else on) for k, on in rp.CLAIMS}
     shifted = {c["key"] for c in doc["claims"] if c["setting"] == "shifted"}
-    assert shifted == {c.key for c in paper if group[c.key] in needed}
+    assert shifted == {c.key for c in paper if rp.GROUP_OF_CLAIM[c.key] in needed}
     assert ("not needed" in text) == (len(needed) < 2)
 
 
