@@ -256,9 +256,11 @@ def draw(table, runs, path: Path):
 
     from analysis import onset, plots, profiles
 
-    fig, axes = plt.subplots(1, 2, figsize=(14, 5.4), layout="constrained",
+    fig, axes = plt.subplots(1, 2, figsize=(14, 7.6), layout="constrained",
                              gridspec_kw={"width_ratios": [1.5, 1]})
     onset.plot_onset(table, ax=axes[0])
+    # below the axes: with a dozen ingredients and more a legend inside hides the points
+    axes[0].legend(fontsize="x-small", ncol=2, loc="upper center", bbox_to_anchor=(0.5, -0.1))
     ids = [str(v) for v in runs["run_id"].to_numpy()]
     shown = [i for i in table if i.name == "base case" or i.params == {"d_small_min": 0.75}]
     for ing in shown:
