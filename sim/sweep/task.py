@@ -36,9 +36,6 @@ def execute_run(run: RunSpec, cancel_name: str | None = None,
         from sim.simulation import FreshStart, Simulation
 
         scene = scene_from_dict(run.scene)
-        if _stop_asked(cancel_name):  # queued when the sweep was stopped: leave no file
-            result.update(status="interrupted", reason="not started: the sweep was stopped")
-            return result
         out = Path(run.path)
         out.parent.mkdir(parents=True, exist_ok=True)
         if file_state(out, run.key)[0] == COMPLETE:
@@ -83,18 +80,6 @@ def _resumable(out: Path, run: RunSpec, progress, command: str):
     if reuse_key(sim.scene) != run.key:
         return None
     return sim
-
-
-def _stop_asked(cancel_name: str | None) -> bool:
-    """Whether the client has set the dask Event `cancel_name` (False outside a worker)."""
-    if not cancel_name:
-        return False
-    try:
-        from distributed import Event, get_client
-
-        return Event(cancel_name, client=get_client()).is_set()
-    except Exception:  # noqa: BLE001 - not inside a dask worker: nothing to ask
-        return False
 
 
 def _cancel_check(cancel_name: str | None, holder: dict) -> Callable[[str, int, int], None] | None:

@@ -171,22 +171,6 @@ def test_stale_file_of_another_scene_is_moved_aside(tmp_path):
     assert Path(path + ".stale").exists() and not Path(path).exists()
 
 
-def test_a_run_queued_when_the_sweep_stops_does_not_start(tmp_path, monkeypatch):
-    from sim.sweep import task
-
-    monkeypatch.setattr(task, "_stop_asked", lambda name: name == "stop-event")
-    import sim.simulation
-
-    def no_simulation(*a, **k):
-        raise AssertionError("a queued run was started")
-
-    monkeypatch.setattr(sim.simulation, "Simulation", no_simulation)
-    run = load_sweep(tiny_spec(seeds=1, grid={"beta": [20.0]}), tmp_path).runs[0]
-    result = execute_run(run, "stop-event")
-    assert result["status"] == "interrupted" and result["reason"].startswith("not started")
-    assert not Path(run.path).exists() and not list(Path(run.path).parent.glob("*"))
-
-
 # --- the command line: interrupt and restart ------------------------------------------------
 
 def _env():
