@@ -5,8 +5,10 @@ Tiny scenes (tens of grains, ~1e3 steps) keep the whole module well under a minu
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -179,6 +181,20 @@ def _env():
     return env
 
 
+@contextlib.contextmanager
+def _sigint_deliverable():
+    """SIGINT handled (not ignored) and not blocked in this process while a child starts:
+    the child inherits an ignored or blocked SIGINT, and the interrupt test needs its own
+    SIGINT to arrive. Yields what this process had, for the failure message."""
+    handler = signal.signal(signal.SIGINT, signal.default_int_handler)
+    mask = signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+    try:
+        yield {"handler": handler, "blocked": sorted(mask)}
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+        signal.signal(signal.SIGINT, handler)
+
+
 def test_cli_interrupt_then_restart_finishes_without_redoing(tmp_path):
     """Deterministic (sim.faults): the long runs hold at step 1000 until they are asked to
     stop, and the client interrupts itself (SIGINT) once the second run has finished, so
@@ -190,8 +206,13 @@ def test_cli_interrupt_then_restart_finishes_without_redoing(tmp_path):
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "sim.sweep_cli", str(path), "--out", str(out),
            "--workers", "2"]
-    res = subprocess.run(cmd, env={**_env(), "CHUTE_FAULT": "step@1000:HOLD,sweep-outcome@2:INT"},
-                         capture_output=True, text=True, timeout=180)
+    with _sigint_deliverable() as before:
+        try:
+            res = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env={
+                **_env(), "CHUTE_FAULT": "step@1000:HOLD,sweep-outcome@2:INT"})
+        except subprocess.TimeoutExpired as exc:
+            pytest.fail(f"the sweep did not stop within 300 s (SIGINT in the test's process: "
+                        f"{before}); its stderr: {exc.stderr}")
     assert res.returncode == 130, res.stderr
     assert "interrupted" in res.stderr
     sweep = load_sweep(path, out)
