@@ -19,6 +19,7 @@ printed beside it), then the report (markdown and JSON) with the cost of each sw
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import subprocess
@@ -467,26 +468,33 @@ def main(argv=None) -> int:
     notes: list[str] = []
     runs, made, measured, groups = {}, {}, {}, {}
     analysis_s = 0.0
-    # The paper's parameters first; the shifted slopes then for the groups that need them.
-    for s in SETTINGS:
-        if s not in args.settings:
-            continue
-        groups[s] = list(args.only)
-        if s == "shifted" and args.shifted == "needed" and "paper" in measured:
-            groups[s] = list(needed_groups(measured["paper"], args.only))
-            if not groups[s]:
+    # The paper's parameters first; the shifted slopes then for the groups that need them,
+    # on one local cluster for both (unless a scheduler is given or nothing is run).
+    with contextlib.ExitStack() as stack:
+        scheduler = args.scheduler
+        if not args.no_run and not scheduler:
+            from sim.sweep import dask_client
+
+            scheduler = stack.enter_context(dask_client(None, args.workers)).scheduler.address
+        for s in SETTINGS:
+            if s not in args.settings:
                 continue
-        sweeps = load(groups[s], [s], out, mode, overrides, args.seeds)
-        if sweeps and not args.no_run:
-            rows = run_all(sweeps, out, args.scheduler, args.workers)
-            cost += rows
-            notes += [f"{r['sweep']}: {len(r['failed'])} runs failed: "
-                      + "; ".join(r["failed"]) for r in rows if r["failed"]]
-        t0 = time.perf_counter()
-        runs[s] = {g: open_group(out, sweeps[(g, s)].name) for g in groups[s]}
-        made[s] = draw(runs[s], args.figures, s, notes)
-        measured[s] = measure(runs[s], s, notes)
-        analysis_s += time.perf_counter() - t0
+            groups[s] = list(args.only)
+            if s == "shifted" and args.shifted == "needed" and "paper" in measured:
+                groups[s] = list(needed_groups(measured["paper"], args.only))
+                if not groups[s]:
+                    continue
+            sweeps = load(groups[s], [s], out, mode, overrides, args.seeds)
+            if sweeps and not args.no_run:
+                rows = run_all(sweeps, out, scheduler, args.workers)
+                cost += rows
+                notes += [f"{r['sweep']}: {len(r['failed'])} runs failed: "
+                          + "; ".join(r["failed"]) for r in rows if r["failed"]]
+            t0 = time.perf_counter()
+            runs[s] = {g: open_group(out, sweeps[(g, s)].name) for g in groups[s]}
+            made[s] = draw(runs[s], args.figures, s, notes)
+            measured[s] = measure(runs[s], s, notes)
+            analysis_s += time.perf_counter() - t0
     skipped = [g for g in args.only if "shifted" in groups and g not in groups["shifted"]]
     previous = previous_verdicts(report.with_suffix(".json"))
     write_report(report, mode, out, runs, made, measured, cost, notes, previous, started,
