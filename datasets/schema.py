@@ -102,8 +102,9 @@ class Var:
 
 _PROFILE_CELLS = "time: mean layer: mean"
 _PROFILE_COMMENT = (
-    "accumulated over every integration step (every profile_stride-th, by default every "
-    "one) of the sample interval ending at this time (profile_steps of them), averaged "
+    "accumulated over every profile_stride-th integration step (by default every 10th, "
+    "at most the record interval apart) of the sample interval ending at this time "
+    "(profile_steps of them), averaged "
     "horizontally over the whole chute length; a grain belongs to the layer that holds its "
     "centre"
 )

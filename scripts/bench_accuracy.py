@@ -194,10 +194,12 @@ def settled_state(seed: int) -> dict:
             if getattr(eng.state, k, None) is not None}
 
 
-def flow_run(state: dict, seed: int, dt: float, variant: str, skin: float, t_flow: float):
+def flow_run(state: dict, seed: int, dt: float, variant: str, skin: float, t_flow: float,
+             profile_stride: int = 1):
     sc = _scene({"seed": seed, "protocol": {"settle_steps": SETTLE, "dt": dt,
                                             "damping_velocity": variant},
-                 "neighbor": {"skin": skin}}, validate=False)
+                 "neighbor": {"skin": skin}, "output": {"profile_stride": profile_stride}},
+                validate=False)
     eng = Engine(sc)
     s = eng.state
     for k in state:
@@ -223,7 +225,10 @@ def flow_run(state: dict, seed: int, dt: float, variant: str, skin: float, t_flo
         h_large.append(float(eng.in_grain_order(s.y)[large].mean()))
         if k == n_rec // 2 - 1:
             eng.take_profiles()  # profiles over the second half only
-    prof = eng.take_profiles()
+        if k == n_rec - 2:
+            early = eng.take_profiles()  # the second half but its last chunk
+    last_chunk = eng.take_profiles()  # one chunk: as many steps as a record of a real run
+    prof = _combined(early, last_chunk)
     t, vx_mean, h_large = map(np.asarray, (t, vx_mean, h_large))
     last = t >= 0.8 * t[-1]
     return {
@@ -232,8 +237,26 @@ def flow_run(state: dict, seed: int, dt: float, variant: str, skin: float, t_flo
         "vx_layer": prof["vx_layer"],
         "omega_layer": prof.get("omega_layer", np.full_like(prof["vx_layer"], np.nan)),
         "count_layer": prof["count_layer"],
+        "vx_layer_chunk": last_chunk["vx_layer"],
+        "omega_layer_chunk": last_chunk.get("omega_layer",
+                                            np.full_like(prof["vx_layer"], np.nan)),
         "cost": cpu / (per * n_rec * dt),
+        "steps per chunk": per,
     }
+
+
+def _combined(a: dict, b: dict) -> dict:
+    """Layer means over the steps of two consecutive `Engine.take_profiles` results, each
+    weighted by its grain count (count_layer x profile_steps)."""
+    wa = np.nan_to_num(a["count_layer"]) * a["profile_steps"]
+    wb = np.nan_to_num(b["count_layer"]) * b["profile_steps"]
+    n = a["profile_steps"] + b["profile_steps"]
+    out = {"profile_steps": n, "count_layer": (wa + wb) / n}
+    with np.errstate(invalid="ignore", divide="ignore"):
+        for key in ("vx_layer", "omega_layer"):
+            if key in a:
+                out[key] = (np.nan_to_num(a[key]) * wa + np.nan_to_num(b[key]) * wb) / (wa + wb)
+    return out
 
 
 def profile_error(runs, ref_runs, key):
@@ -301,9 +324,15 @@ def main(argv=None):
                    "2.5e-4 to 2e-3)")
     p.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS),
                    help="damping-velocity variants (default both)")
+    p.add_argument("--profile-strides", type=int, nargs="+", metavar="K",
+                   help="output.profile_stride values to compare at the scene's own dt and "
+                        "variant, on the same trajectories (default 1 2 5 10 20; 1 10 quick; "
+                        "none when --dts is given)")
     args = p.parse_args(argv)
     if args.quick:
         args.seeds, args.t_flow, args.t_energy = 2, 4.0, 5.0
+    if args.profile_strides is None:
+        args.profile_strides = [] if args.dts else ([1, 10] if args.quick else [1, 2, 5, 10, 20])
     from sim.sweep_cli import parse_overrides
     from sim.sweep.spec import _nested
 
@@ -428,6 +457,10 @@ def main(argv=None):
     else:
         print("\nNo configuration meets the acceptance rule (see the table).")
 
+    strides = sorted(set(args.profile_strides) | ({1} if args.profile_strides else set()))
+    if strides:
+        profile_sampling(states, seeds, ref_runs, strides, args.t_flow, out)
+
     with open(out / "accuracy.csv", "w", newline="") as fh:
         keys = sorted({k for r in rows for k in r})
         w = csv.DictWriter(fh, fieldnames=keys)
@@ -436,6 +469,62 @@ def main(argv=None):
     draw(rows, quantities, out / "error_vs_cost.png", len(seeds), args.t_flow)
     print(f"wrote {out / 'accuracy.csv'} and {out / 'error_vs_cost.png'} "
           f"({time.time() - wall0:.0f} s)")
+
+
+def profile_sampling(states, seeds, ref_runs, strides, t_flow, out: Path):
+    """Layer profiles accumulated every k-th step against every step, at the scene's own dt
+    and damping variant. The profile sums do not feed back into the dynamics, so the runs
+    of one seed follow the same trajectory at every k (checked: flow speed and rise rate
+    equal) and their profiles differ only by which steps were sampled. Printed per k: the
+    CPU cost against k = 1, that sampling difference (relative RMS over the layers holding
+    grains; over the second half of the run and over its last chunk, one record's worth of
+    steps), and the error against the dt = 1e-4 reference ensemble, as in the main table.
+    Writes profile_stride.csv."""
+    sc = _scene({})
+    dt, variant, skin = sc.protocol.dt, sc.protocol.damping_velocity, sc.neighbor.skin
+    runs = {k: [flow_run(states[sd], sd, dt, variant, skin, t_flow, profile_stride=k)
+                for sd in seeds] for k in strides}
+    base = runs[1]
+    same = all(a["flow speed"] == b["flow speed"] and a["rise rate"] == b["rise rate"]
+               for k in strides for a, b in zip(runs[k], base))
+    cnt = np.nanmean([r["count_layer"] for r in base], axis=0)
+    use = cnt >= 1.0
+
+    def sampling(k, key):
+        out_ = []
+        for a, b in zip(runs[k], base):
+            x, y = a[key][use], b[key][use]
+            out_.append(math.sqrt(float(np.nanmean((x - y) ** 2)) / float(np.nanmean(y ** 2))))
+        return max(out_)
+
+    cost1 = statistics.median(r["cost"] for r in base)
+    print(f"\nProfile sampling ({variant}, dt = {dt:g}, {len(seeds)} seeds, t = {t_flow:g}; "
+          f"a chunk = {base[0]['steps per chunk']} steps, one record at output.interval = "
+          f"{base[0]['steps per chunk']}); same trajectories at every stride: "
+          f"{'yes' if same else 'NO'}")
+    print(f"{'stride':>6s} {'cost s/t':>8s} {'vs 1':>5s} {'vx, half':>9s} {'vx, chunk':>9s} "
+          f"{'w, half':>9s} {'w, chunk':>9s} {'vx prof vs dt=1e-4':>19s}")
+    rows = []
+    for k in strides:
+        cost = statistics.median(r["cost"] for r in runs[k])
+        err, spread = profile_error(runs[k], ref_runs, "vx_layer")
+        row = {"profile_stride": k, "cost": cost, "cost vs 1": cost / cost1,
+               "vx sampling, half": sampling(k, "vx_layer"),
+               "vx sampling, chunk": sampling(k, "vx_layer_chunk"),
+               "omega sampling, half": sampling(k, "omega_layer"),
+               "omega sampling, chunk": sampling(k, "omega_layer_chunk"),
+               "vx profile": err, "vx profile spread": spread}
+        rows.append(row)
+        print(f"{k:6d} {cost:8.3g} {cost / cost1:5.2f} {row['vx sampling, half']:9.2g} "
+              f"{row['vx sampling, chunk']:9.2g} {row['omega sampling, half']:9.2g} "
+              f"{row['omega sampling, chunk']:9.2g} {err:10.2g}+-{spread:<7.2g}")
+    print("(sampling: the largest over the seeds of the relative RMS difference from stride 1 "
+          "on the same trajectory; the last column as 'vx prof' in the main table)")
+    with open(out / "profile_stride.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    return rows
 
 
 def draw(rows, quantities, path, n_seeds, t_flow):

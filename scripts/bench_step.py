@@ -178,6 +178,8 @@ def main(argv=None):
                 ("b20 rotation before", merge(base, first), True),
                 ("b20 no rotation before", merge(norot, first), True),
                 ("b20 rotation no profiles", base, False),
+                ("b20 rotation every-step profiles",
+                 merge(base, {"output": {"profile_stride": 1}}), False),
                 ("b20 rotation global", merge(base, glob), False),
                 ("b20 no rotation global", merge(norot, glob), False),
                 ("b20 rotation stress", merge(base, {"output": {"stress": True}}), False)]
@@ -217,10 +219,10 @@ def main(argv=None):
                          args.steps / max(t["rebuilds"], 1), c.engine._n_pairs[0] / c.n))
             c.sim.writer.close("completed")
     ref = rows[0][3]
-    print(f"{'scene':24s} {'grains':>6s} {'us/step':>8s} {'ns/grain-step':>13s} {'vs rotation':>11s} "
+    print(f"{'scene':32s} {'grains':>6s} {'us/step':>8s} {'ns/grain-step':>13s} {'vs rotation':>11s} "
           f"{'forces':>7s} {'pairs':>6s} {'output':>7s} {'steps/rebuild':>13s} {'pairs/grain':>11s}")
     for name, n, us, ns, f, b, o, per, ppg in rows:
-        print(f"{name:24s} {n:6d} {us:8.1f} {ns:13.1f} {ns / ref:11.2f} {f:7.0%} {b:6.0%} {o:7.0%} "
+        print(f"{name:32s} {n:6d} {us:8.1f} {ns:13.1f} {ns / ref:11.2f} {f:7.0%} {b:6.0%} {o:7.0%} "
               f"{per:13.1f} {ppg:11.2f}")
     print(f"(median of {args.repeats} x {args.steps} steps after {args.settle} settle + {args.develop} "
           f"flow steps; 'forces', 'pairs' = share of a step; 'output' = share of the run time at "
@@ -229,6 +231,7 @@ def main(argv=None):
     pairs = [("local rebuild criterion", name + " global", name)
              for name in ("b20 rotation", "b20 no rotation")]
     pairs.append(("output.stress = true", "b20 rotation", "b20 rotation stress"))
+    pairs.append(("profiles every 10th step", "b20 rotation every-step profiles", "b20 rotation"))
     if not args.no_baseline:
         pairs += [("against first kernels", name + " before", name)
                   for name in ("b20 rotation", "b20 no rotation")]

@@ -129,12 +129,22 @@ class Protocol:
 class Output:
     interval: int = 1000         # steps between records
     layer_width: float = 1.0     # height of a profile layer
-    profile_stride: int = 1      # accumulate layer profiles every this many steps
+    # accumulate layer profiles every this many steps, at most `interval` apart (so that a
+    # record always holds a sample): every 10th step costs 0.93 of every step and moves a
+    # record's vx profile by 2e-4 of itself (scripts/bench_accuracy.py, README)
+    profile_stride: int = 10
     grain_fields: tuple[str, ...] = GRAIN_FIELDS  # per-grain series to write
     # layer stresses and the force on the base (sim.kernels.stress), sampled every
     # stress_stride steps; off, a run computes and writes none of it
     stress: bool = False
     stress_stride: int = 20
+
+    def __post_init__(self):
+        # a stride longer than the record interval would leave records without a profile
+        # sample; the stride written to the run file is the one used
+        if (isinstance(self.profile_stride, int) and isinstance(self.interval, int)
+                and self.interval >= 1 and self.profile_stride > self.interval):
+            object.__setattr__(self, "profile_stride", self.interval)
 
 
 REBUILD_CRITERIA = ("local", "global")

@@ -32,7 +32,7 @@ import math
 import numpy as np
 
 from sim.kernels import contact
-from sim.kernels._jit import helper
+from sim.kernels._jit import helper, inline, simd
 from sim.kernels.layout import GRAIN_BLOCK
 from sim.kernels.status import BELOW_BASE, DIAG_GRAIN, NONFINITE, OK, TOO_FAST
 
@@ -46,6 +46,15 @@ def n_grain_blocks(n_mobile: int) -> int:
     return max(-(-n_mobile // GRAIN_BLOCK), 1)
 
 
+@inline
+def accelerations(law, fx, fy, torque, inv_mass, inv_inertia, i, half_dt, gx, gy):
+    """Grain i's half-kick increments of v and omega: dt/2 (f/m + g), dt/2 tau/I."""
+    ax = half_dt * (fx[i] * inv_mass[i] + gx)
+    ay = half_dt * (fy[i] * inv_mass[i] + gy)
+    aw = half_dt * torque[i] * inv_inertia[i] if contact.rotates(law) else 0.0
+    return ax, ay, aw
+
+
 @helper
 def kick_range(law, g, a0, a1, p, finish, start_next, accumulate, sums):
     """finish: closing half kick; accumulate: add full-step values to the layer sums;
@@ -53,7 +62,17 @@ def kick_range(law, g, a0, a1, p, finish, start_next, accumulate, sums):
     velocity the next force evaluation damps with, vd (with ``p.predict`` the estimate
     v(t + dt) = v(t + dt/2) + dt/2 a(t); without, vd is v itself: the engine passes the
     velocity arrays as vd), and f zeroed for that evaluation (the base disks' entries are
-    zeroed by the caller). Grains a0 <= i < a1, one grain block: its profile sums."""
+    zeroed by the caller). Grains a0 <= i < a1, one grain block: its profile sums.
+
+    The steps between profile samples (all but one in ``output.profile_stride``) take a
+    loop of their own with no branch, which LLVM vectorises (`both_kicks`); the same
+    arithmetic, so the same bits."""
+    if finish and start_next and not accumulate:
+        if p.predict:
+            both_kicks_predicted(law, g, a0, a1, p)
+        else:
+            both_kicks(law, g, a0, a1, p)
+        return
     rotates = contact.rotates(law)
     half_dt = 0.5 * p.dt
     gx, gy, predict = p.gx, p.gy, p.predict
@@ -65,9 +84,8 @@ def kick_range(law, g, a0, a1, p, finish, start_next, accumulate, sums):
     vdx, vdy, wd = g.vdx, g.vdy, g.wd
     # unsigned indices: no negative-index test on each access (worth 60 % of this loop)
     for i in range(np.uint64(a0), np.uint64(a1)):
-        ax = half_dt * (fx[i] * inv_mass[i] + gx)
-        ay = half_dt * (fy[i] * inv_mass[i] + gy)
-        aw = half_dt * torque[i] * inv_inertia[i] if rotates else 0.0
+        ax, ay, aw = accelerations(law, fx, fy, torque, inv_mass, inv_inertia, i, half_dt,
+                                   gx, gy)
         if finish:
             vx[i] += ax
             vy[i] += ay
@@ -96,6 +114,49 @@ def kick_range(law, g, a0, a1, p, finish, start_next, accumulate, sums):
             fy[i] = 0.0
             if rotates:
                 torque[i] = 0.0
+
+
+# The closing and the opening half kick of a step with no profile sample, in one loop with
+# no branch. `simd`: its arrays carry the noalias attribute, which LLVM needs to vectorise
+# the loop; it holds here, for vd is not touched where it is v itself (no prediction).
+@simd
+def both_kicks(law, g, a0, a1, p):
+    rotates = contact.rotates(law)
+    half_dt, gx, gy = 0.5 * p.dt, p.gx, p.gy
+    vx, vy, omega, fx, fy, torque = g.vx, g.vy, g.omega, g.fx, g.fy, g.torque
+    inv_mass, inv_inertia = g.inv_mass, g.inv_inertia
+    for i in range(np.uint64(a0), np.uint64(a1)):
+        ax, ay, aw = accelerations(law, fx, fy, torque, inv_mass, inv_inertia, i, half_dt,
+                                   gx, gy)
+        vx[i] = vx[i] + ax + ax
+        vy[i] = vy[i] + ay + ay
+        fx[i] = 0.0
+        fy[i] = 0.0
+        if rotates:
+            omega[i] = omega[i] + aw + aw
+            torque[i] = 0.0
+
+
+@simd
+def both_kicks_predicted(law, g, a0, a1, p):
+    """`both_kicks`, and the damping velocities vd = v + a for the prediction."""
+    rotates = contact.rotates(law)
+    half_dt, gx, gy = 0.5 * p.dt, p.gx, p.gy
+    vx, vy, omega, fx, fy, torque = g.vx, g.vy, g.omega, g.fx, g.fy, g.torque
+    inv_mass, inv_inertia, vdx, vdy, wd = g.inv_mass, g.inv_inertia, g.vdx, g.vdy, g.wd
+    for i in range(np.uint64(a0), np.uint64(a1)):
+        ax, ay, aw = accelerations(law, fx, fy, torque, inv_mass, inv_inertia, i, half_dt,
+                                   gx, gy)
+        vx[i] = vx[i] + ax + ax
+        vy[i] = vy[i] + ay + ay
+        vdx[i] = vx[i] + ax
+        vdy[i] = vy[i] + ay
+        fx[i] = 0.0
+        fy[i] = 0.0
+        if rotates:
+            omega[i] = omega[i] + aw + aw
+            wd[i] = omega[i] + aw
+            torque[i] = 0.0
 
 
 @helper

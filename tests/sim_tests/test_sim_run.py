@@ -64,8 +64,10 @@ def test_dataset_contents_follow_the_protocol(tmp_path):
     np.testing.assert_allclose(ds.vx.mean("grain"), ds.mean_vx, rtol=1e-12, atol=1e-14)
     ke = 0.5 * (ds.mass * (ds.vx ** 2 + ds.vy ** 2)).sum("grain")
     np.testing.assert_allclose(ke, ds.kinetic_energy, rtol=1e-12)
-    # profiles: the first record has no interval, the others count every grain once a step
-    assert int(ds.profile_steps[0]) == 0 and np.all(ds.profile_steps[1:] == 100)
+    # profiles: the first record has no interval, the others count every grain once a
+    # sampled step (every output.profile_stride-th: 10 of the interval's 100 by default)
+    assert int(ds.attrs["param_output_profile_stride"]) == 10
+    assert int(ds.profile_steps[0]) == 0 and np.all(ds.profile_steps[1:] == 10)
     assert np.isnan(ds.vx_layer[0]).all()
     np.testing.assert_allclose(ds.count_layer[1:].sum("layer"), 204, rtol=1e-12)
     np.testing.assert_allclose(ds.count_large_layer[1:].sum("layer"), 4, rtol=1e-12)
