@@ -4,8 +4,9 @@ Three limits, each a rule the engine enforces or a failure the stability map sho
 (`scripts/stress_stability.py`):
 
 1. **Damping.** A damping rate c = gamma / m_red needs dt * c below a bound that depends
-   on the damping-velocity variant (the transverse force, which also spins both disks,
-   counts three times).
+   on the damping-velocity variant; the transverse force, which also spins both disks,
+   counts three times, and so does the normal damping, for a grain's contacts in a dense
+   pile damp it together (`NORMAL_WEIGHT`).
 2. **Speed.** A grain may move at most `MAX_STEP` of its diameter in one step (the engine's
    TOO_FAST stop). The speeds the scene produces: the fall from the initial placement
    (from the top of the placement band to the base line: sqrt(2 g h)), the explicit
@@ -42,6 +43,13 @@ MAX_OVERLAP = 0.5              # sim.engine.MAX_OVERLAP: of the contact distance
 # ran and the smallest that failed, rounded towards refusing.
 DAMPING_LIMIT = {"half_step": 1.6, "predicted": 0.8}   # dt * gamma / m_red
 TRANSVERSE_WEIGHT = 3.0        # the transverse damping also spins both disks
+# In a dense pile a grain's normal contacts damp it together (the damping matrix of a
+# packing has eigenvalues a few times a lone pair's). Measured on the base scene with
+# gamma_n = 300 (gamma_s = 100), t = 300 after the tilt, 3 seeds: dt = 1.2e-3 failed 3/3
+# while settling, 1e-3 failed 1/3 (at t = 234), 8.5e-4 ran 3/3; the lone-pair bound gave
+# 2.7e-3. With the weight the check gives 8.9e-4; where gamma_n = gamma_s (the map) the
+# transverse limit was already the same.
+NORMAL_WEIGHT = 3.0
 ELASTIC_SPEEDUP = 2.0          # fastest grain over the fall speed without normal damping
 STIFFNESS_LIMIT = 0.75         # omega * dt at the load's overlap
 MAX_LOAD_OVERLAP = 0.475       # 0.95 x MAX_OVERLAP: many-body contacts add the rest
@@ -169,7 +177,7 @@ def dt_limit(scene, load: Load | None = None) -> tuple[float, str, str | None]:
     bound = DAMPING_LIMIT.get(pr.damping_velocity, min(DAMPING_LIMIT.values()))
     inv_m_red = max(1.0 / mu for _, mu, _, _ in pairs)
     if c.gamma_n > 0:
-        limits.append((bound / (c.gamma_n * inv_m_red),
+        limits.append((bound / (NORMAL_WEIGHT * c.gamma_n * inv_m_red),
                        f"contact.gamma_n = {c.gamma_n:g} on the smallest grains (d = {d_min:g}) "
                        f"with {variant}"))
     if scene.rotating:

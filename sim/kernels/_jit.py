@@ -88,6 +88,17 @@ helper = kernel
 # A block pass that only reads its arrays and writes its buffer (see the module docstring):
 # a function of its own, so that its arguments carry the noalias attribute.
 simd = functools.partial(kernel, noalias=True) if NOALIAS else kernel
+# The kicks, without contraction: whether LLVM fuses v + dt/2 (f/m + g) into FMAs there
+# depends on how it versions the loop on its runtime flags, and it versioned the loop with
+# a profile sample differently from the loop without one (for the frictionless law), so
+# the trajectory depended on output.profile_stride at the last bit. Unfused, the kicks
+# round the same way in every version (they are limited by memory, not by the flops).
+# (fastmath=False must be said: a kernel that does not set it takes its caller's flags)
+exact_helper = functools.partial(numba.njit, cache=True, error_model="numpy", nogil=True,
+                                 fastmath=False)
+exact_simd = functools.partial(exact_helper, noalias=True) if NOALIAS else exact_helper
+exact_inline = functools.partial(numba.njit, inline="always", error_model="numpy",
+                                 fastmath=False)
 
 
 def packed_ops(dispatcher, *args) -> dict[str, int]:

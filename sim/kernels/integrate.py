@@ -32,7 +32,7 @@ import math
 import numpy as np
 
 from sim.kernels import contact
-from sim.kernels._jit import helper, inline, simd
+from sim.kernels._jit import exact_helper, exact_inline, exact_simd, helper
 from sim.kernels.layout import GRAIN_BLOCK
 from sim.kernels.status import BELOW_BASE, DIAG_GRAIN, NONFINITE, OK, TOO_FAST
 
@@ -46,7 +46,7 @@ def n_grain_blocks(n_mobile: int) -> int:
     return max(-(-n_mobile // GRAIN_BLOCK), 1)
 
 
-@inline
+@exact_inline
 def accelerations(law, fx, fy, torque, inv_mass, inv_inertia, i, half_dt, gx, gy):
     """Grain i's half-kick increments of v and omega: dt/2 (f/m + g), dt/2 tau/I."""
     ax = half_dt * (fx[i] * inv_mass[i] + gx)
@@ -55,7 +55,7 @@ def accelerations(law, fx, fy, torque, inv_mass, inv_inertia, i, half_dt, gx, gy
     return ax, ay, aw
 
 
-@helper
+@exact_helper
 def kick_range(law, g, a0, a1, p, finish, start_next, accumulate, sums):
     """finish: closing half kick; accumulate: add full-step values to the layer sums;
     start_next: opening half kick of the next step (same f, so the same increment), the
@@ -119,7 +119,7 @@ def kick_range(law, g, a0, a1, p, finish, start_next, accumulate, sums):
 # The closing and the opening half kick of a step with no profile sample, in one loop with
 # no branch. `simd`: its arrays carry the noalias attribute, which LLVM needs to vectorise
 # the loop; it holds here, for vd is not touched where it is v itself (no prediction).
-@simd
+@exact_simd
 def both_kicks(law, g, a0, a1, p):
     rotates = contact.rotates(law)
     half_dt, gx, gy = 0.5 * p.dt, p.gx, p.gy
@@ -137,7 +137,7 @@ def both_kicks(law, g, a0, a1, p):
             torque[i] = 0.0
 
 
-@simd
+@exact_simd
 def both_kicks_predicted(law, g, a0, a1, p):
     """`both_kicks`, and the damping velocities vd = v + a for the prediction."""
     rotates = contact.rotates(law)

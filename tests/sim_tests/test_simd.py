@@ -107,3 +107,44 @@ def test_frictionless_scalar_loop_gives_the_forces_of_its_block_pass():
         forces.append(np.concatenate([g.fx.copy(), g.fy.copy()]))
     assert np.count_nonzero(forces[0]) > n / 4
     np.testing.assert_array_equal(forces[0], forces[1])
+
+
+@pytest.mark.parametrize("extra", [{}, {"protocol": {"damping_velocity": "predicted"}},
+                                   {"contact": {"rotation": False}}],
+                         ids=["half_step", "predicted", "frictionless"])
+def test_kicks_between_profile_samples_give_the_same_trajectory(extra):
+    """Steps without a profile sample kick in their own vectorised loop (`both_kicks`); with
+    a sample every step the general loop does every kick. Same arithmetic: same bits."""
+    def final(stride):
+        data = small_scene_data(**extra) if extra else small_scene_data()
+        data.setdefault("output", {})["profile_stride"] = stride
+        eng = Engine(scene_from_dict(data))
+        eng.advance(600)
+        eng.tilt()
+        eng.advance(900)
+        return [eng.in_grain_order(getattr(eng.state, k)).copy() for k in ("x", "y", "vx", "vy")]
+
+    for a, b in zip(final(1), final(7)):
+        np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.skipif(not _jit.NOALIAS, reason="this Numba has no noalias flag: scalar fallback")
+@pytest.mark.parametrize("kick", ["both_kicks", "both_kicks_predicted"])
+def test_kicks_without_a_profile_sample_are_vectorised(kick):
+    from sim.kernels import integrate
+
+    eng = _engine(True)
+    fn = getattr(integrate, kick)
+    options = {k: v for k, v in fn.targetoptions.items() if k not in ("cache", "nopython")}
+    fresh = njit(**options)(fn.py_func)
+    fresh(eng._law(), eng._grains(), 0, 64, eng._params())
+    asm = "".join(fresh.inspect_asm().values())
+    import re
+    assert len(re.findall(r"\bv(add|mul)pd\s+[^\n]*%ymm", asm)) >= 4
+
+
+def test_profile_stride_is_at_most_the_record_interval():
+    sc = scene_from_dict({"output": {"interval": 4}})
+    assert sc.output.profile_stride == 4
+    assert scene_from_dict({}).output.profile_stride == 10
+    assert scene_from_dict({"output": {"profile_stride": 3}}).output.profile_stride == 3

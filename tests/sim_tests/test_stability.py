@@ -280,6 +280,8 @@ MAP_FAILURES = [
     pytest.param({"protocol": {"g": 500.0}}, 7.29e-4, id="g500"),
     pytest.param({"protocol": {"damping_velocity": "predicted"}}, 1.76e-3, id="predicted"),
     pytest.param({"grains": {"d_small_min": 0.5}}, 1.41e-3, id="polydisperse-0.5"),
+    # the base scene, long runs (README, "The time-step check"): 1 of 3 seeds failed at t = 234
+    pytest.param({"contact": {"gamma_n": 300.0}}, 1e-3, id="gamma_n300-base-flow"),
 ]
 
 
