@@ -145,7 +145,7 @@ def test_console_script_runs_two_disks_from_the_command_line(tmp_path):
 @pytest.mark.parametrize("args, expected", [
     (["--set", "beta=95", "--set", "dt=0.02"],
      ["protocol.beta_deg = 95.0 is out of range [-90, 90]",
-      "protocol.dt = 0.02 is too large: it must be at most 0.00267, set by contact.gamma_s"]),
+      "protocol.dt = 0.02 is too large: it must be at most 0.00267, set by contact.gamma_n"]),
     (["--set", "mu=abc", "--set", "beta=95", "--set", "dt=0.02"],
      ["contact.mu = 'abc' must be a number", "protocol.beta_deg = 95.0 is out of range",
       "protocol.dt = 0.02 is too large"]),
