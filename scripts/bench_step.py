@@ -174,12 +174,14 @@ def main(argv=None):
     norot = merge(base, {"contact": {"rotation": False}})
     glob = {"neighbor": {"rebuild_criterion": "global"}}
     first = {"neighbor": {"sort_interval": 0}}  # the first kernels: storage left as placed
+    every_step = {"output": {"profile_stride": 1}}
     variants = [("b20 rotation", base, False), ("b20 no rotation", norot, False),
                 ("b20 rotation before", merge(base, first), True),
                 ("b20 no rotation before", merge(norot, first), True),
+                # the first kernels on the base scene as it was then: profiles every step
+                ("b20 rotation before every-step", merge(merge(base, first), every_step), True),
                 ("b20 rotation no profiles", base, False),
-                ("b20 rotation every-step profiles",
-                 merge(base, {"output": {"profile_stride": 1}}), False),
+                ("b20 rotation every-step profiles", merge(base, every_step), False),
                 ("b20 rotation global", merge(base, glob), False),
                 ("b20 no rotation global", merge(norot, glob), False),
                 ("b20 rotation stress", merge(base, {"output": {"stress": True}}), False)]
@@ -235,6 +237,8 @@ def main(argv=None):
     if not args.no_baseline:
         pairs += [("against first kernels", name + " before", name)
                   for name in ("b20 rotation", "b20 no rotation")]
+        pairs.append(("first kernels, old scene", "b20 rotation before every-step",
+                      "b20 rotation"))
     print(f"\n{'change':24s} {'scene':17s} {'before ns':>9s} {'after ns':>9s} {'after/before':>12s}")
     for change, before, after in pairs:
         b, a = by[before][3], by[after][3]
