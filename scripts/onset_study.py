@@ -348,7 +348,7 @@ def main(argv=None) -> int:
     lines += findings(table, corr, matters, poly_note, split_table)
     lines += ["", "## Runs and cost", "",
               "Runs: t = 501 after the tilt (334,000 steps of dt = 1.5e-3; g = 5 and 20: the "
-              "same number of units sqrt(d/g); γ_n = 300 and the widest mixture at dt = 1e-3), "
+              "same number of units sqrt(d/g); γ_n = 300 at dt = 8e-4 and the widest mixture at 9e-4, below the time-step check), "
               "profiles in layers 0.25 d thick, 2 seeds a point" +
               (f", then {args.rounds} follow-up round(s): 4 seeds where the first two "
                "disagree, the bracket extended by 2° steps where it is open"
