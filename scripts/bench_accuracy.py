@@ -459,7 +459,7 @@ def main(argv=None):
 
     strides = sorted(set(args.profile_strides) | ({1} if args.profile_strides else set()))
     if strides:
-        profile_sampling(states, seeds, ref_runs, strides, args.t_flow, out)
+        profile_sampling(states, seeds, ref_runs, strides, args.t_flow, out, runs)
 
     with open(out / "accuracy.csv", "w", newline="") as fh:
         keys = sorted({k for r in rows for k in r})
@@ -471,7 +471,7 @@ def main(argv=None):
           f"({time.time() - wall0:.0f} s)")
 
 
-def profile_sampling(states, seeds, ref_runs, strides, t_flow, out: Path):
+def profile_sampling(states, seeds, ref_runs, strides, t_flow, out: Path, done: dict):
     """Layer profiles accumulated every k-th step against every step, at the scene's own dt
     and damping variant. The profile sums do not feed back into the dynamics, so the runs
     of one seed follow the same trajectory at every k (checked: flow speed and rise rate
@@ -479,11 +479,14 @@ def profile_sampling(states, seeds, ref_runs, strides, t_flow, out: Path):
     CPU cost against k = 1, that sampling difference (relative RMS over the layers holding
     grains; over the second half of the run and over its last chunk, one record's worth of
     steps), and the error against the dt = 1e-4 reference ensemble, as in the main table.
-    Writes profile_stride.csv."""
+    Writes profile_stride.csv. ``done``: the main table's runs (every one samples every
+    step), reused for k = 1 where they hold the scene's own configuration."""
     sc = _scene({})
     dt, variant, skin = sc.protocol.dt, sc.protocol.damping_velocity, sc.neighbor.skin
-    runs = {k: [flow_run(states[sd], sd, dt, variant, skin, t_flow, profile_stride=k)
-                for sd in seeds] for k in strides}
+    every_step = done.get((variant, dt, skin))
+    runs = {k: (every_step if k == 1 and isinstance(every_step, list) else
+                [flow_run(states[sd], sd, dt, variant, skin, t_flow, profile_stride=k)
+                 for sd in seeds]) for k in strides}
     base = runs[1]
     same = all(a["flow speed"] == b["flow speed"] and a["rise rate"] == b["rise rate"]
                for k in strides for a, b in zip(runs[k], base))

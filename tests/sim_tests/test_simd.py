@@ -6,6 +6,8 @@ Only the machine code is inspected here, never the clock (speed: scripts/bench_s
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 from numba import njit
@@ -139,7 +141,6 @@ def test_kicks_without_a_profile_sample_are_vectorised(kick):
     fresh = njit(**options)(fn.py_func)
     fresh(eng._law(), eng._grains(), 0, 64, eng._params())
     asm = "".join(fresh.inspect_asm().values())
-    import re
     assert len(re.findall(r"\bv(add|mul)pd\s+[^\n]*%ymm", asm)) >= 4
 
 
