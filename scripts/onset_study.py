@@ -98,13 +98,37 @@ def run_round(sweeps, out: Path, scheduler, workers, cost: list, stage: str):
     rep = run_sweeps(sweeps, scheduler=scheduler, n_workers=workers, progress=True,
                      out_root=out)
     done = [o for o in rep.outcomes if o.status == "completed"]
-    cost.append({"stage": stage, "wall_s": rep.wall_s, "workers": rep.n_workers,
-                 "computed": sum(getattr(o.run, "role", "run") != "pile" for o in done),
-                 "piles": sum(getattr(o.run, "role", "run") == "pile" for o in done),
-                 "core_s": float(sum(o.wall_s for o in done if o.wall_s == o.wall_s)),
-                 "steps": int(sum(_steps(o.run) for o in done)),
-                 "failed": [f"{o.run.label}: {(o.reason or '?').splitlines()[-1]}"
-                            for o in rep.failed]})
+    row = {"stage": stage, "wall_s": rep.wall_s, "workers": rep.n_workers,
+           "computed": sum(getattr(o.run, "role", "run") != "pile" for o in done),
+           "piles": sum(getattr(o.run, "role", "run") == "pile" for o in done),
+           "core_s": float(sum(o.wall_s for o in done if o.wall_s == o.wall_s)),
+           "steps": int(sum(_steps(o.run) for o in done)),
+           "failed": [f"{o.run.label}: {(o.reason or '?').splitlines()[-1]}"
+                      for o in rep.failed],
+           "date": time.strftime("%Y-%m-%d %H:%M")}
+    cost.append(row)
+    log_cost(out, row)
+
+
+#: Every stage that computed runs into a run folder, in the order they ran: the cost of the
+#: runs there, for a later call that only reads them (`--no-run`).
+COST_LOG = "onset_cost.json"
+
+
+def log_cost(out: Path, row: dict) -> None:
+    rows = logged_cost(out) + [row]
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = out / (COST_LOG + ".tmp")
+    tmp.write_text(json.dumps(rows, indent=1))
+    tmp.replace(out / COST_LOG)
+
+
+def logged_cost(out: Path) -> list[dict]:
+    try:
+        rows = json.loads((out / COST_LOG).read_text())
+    except (OSError, ValueError):
+        return []
+    return rows if isinstance(rows, list) else []
 
 
 def study(spec_name: str, out: Path, mode: str, variants: list[str] | None, rounds: int,
@@ -325,6 +349,9 @@ def main(argv=None) -> int:
     corr = onset.follows(table, PAPER_BETA)
     args.out.mkdir(parents=True, exist_ok=True)
     draw(table, main_runs, args.out / "onset.png")
+    logged = args.no_run and not cost
+    if logged:  # this call computed nothing: the cost of the runs as recorded when they ran
+        cost = logged_cost(out)
     core = sum(c["core_s"] for c in cost)
     wall = sum(c["wall_s"] for c in cost)
     lines = ["# Which ingredient sets the onset slope", "",
@@ -356,14 +383,25 @@ def main(argv=None) -> int:
                "are open stay open") +
               ("; the polydispersity split was not run (`--no-split`)" if args.no_split
                else "") + " (see `scripts/onset_study.py`).", "",
-              "| stage | runs (piles) | steps | core-seconds | µs a step | wall [s] |",
-              "|---|---|---|---|---|---|"]
-    for c in cost:
-        us = 1e6 * c["core_s"] / c["steps"] if c["steps"] else float("nan")
-        lines.append(f"| {c['stage']} | {c['computed']} ({c['piles']}) | {c['steps']:.3g} | "
-                     f"{c['core_s']:.0f} | {us:.1f} | {c['wall_s']:.0f} |")
-    lines += ["", f"Total: {wall:.0f} s wall ({wall / 60:.1f} min), {core:.0f} core-seconds; "
-                  f"this call {time.perf_counter() - started:.0f} s.", ""]
+              ]
+    if logged:
+        lines += [("This call ran nothing (`--no-run`); the cost below is that of the "
+                   f"stages that computed the runs in `{out.name}`, as recorded when they ran "
+                   f"(`{COST_LOG}` there)." if cost else
+                   "This call ran nothing (`--no-run`), and the run folder has no record of "
+                   "what computing its runs cost."), ""]
+    if cost:
+        lines += ["| stage | ran | runs (piles) | steps | core-seconds | µs a step | wall [s] |",
+                  "|---|---|---|---|---|---|---|"]
+        for c in cost:
+            us = 1e6 * c["core_s"] / c["steps"] if c["steps"] else float("nan")
+            lines.append(f"| {c['stage']} | {c.get('date', '')} | {c['computed']} "
+                         f"({c['piles']}) | {c['steps']:.3g} | {c['core_s']:.0f} | {us:.1f} | "
+                         f"{c['wall_s']:.0f} |")
+        lines += ["", f"Total: {wall:.0f} s wall ({wall / 60:.1f} min), {core:.0f} "
+                      f"core-seconds; this call {time.perf_counter() - started:.0f} s.", ""]
+    else:
+        lines += [f"This call: {time.perf_counter() - started:.0f} s.", ""]
     failed = [f for c in cost for f in c["failed"]]
     if failed:
         lines += ["Failed runs:", ""] + [f"- {f}" for f in failed] + [""]
