@@ -212,12 +212,79 @@ def rebuild_range(band_range, has_fixed, disp_range):
         disp_range[1] = 0.0
 
 
+# The drift of a grain block, in three loops. A first loop with no branch and no store,
+# which LLVM vectorises, asks whether any grain needs the careful path (a non-finite or too
+# long step, the top wall, the base); nearly always none does, and a second vectorised loop
+# moves them, a third widens the displacement ranges (a scatter into the bands, scalar).
+# Otherwise the careful loop does all of it grain by grain. Every one is compiled without
+# contraction (as the kicks: whether LLVM fuses x + dt v into an FMA must not depend on
+# which loop ran), so the paths give the same bits. Measured on the base scene (2,020
+# grains, one thread): 9.7 ns a grain as one branchy loop, of which the bands 4.4.
 @helper
 def drift_range(g, a0, a1, p, band_range):
     """x += dt v for grains a0 <= i < a1, with the top wall and the checks: returns (status,
     first bad grain or -1), and widens band_range[band] (lowest and highest x and y
     displacement since the last build) with each grain's, its band being its height at the
     build times p.inv_band_h."""
+    if needs_care(g, a0, a1, p):
+        return drift_careful(g, a0, a1, p, band_range)
+    move(g, a0, a1, p)
+    widen_bands(g, a0, a1, p, band_range)
+    return OK, -1
+
+
+@exact_simd
+def needs_care(g, a0, a1, p):
+    """Whether the step of any grain a0 <= i < a1 is not finite, longer than
+    p.max_step_fraction of its radius, above the top wall or below the base (the careful
+    path's cases), computed as drift_careful does."""
+    x, y, vx, vy, radius = g.x, g.y, g.vx, g.vy, g.radius
+    dt, top, use_top, use_base = p.dt, p.top, p.use_top, p.use_base
+    max_step_fraction = p.max_step_fraction
+    care = False
+    for i in range(np.uint64(a0), np.uint64(a1)):
+        sx = dt * vx[i]
+        sy = dt * vy[i]
+        xi = x[i] + sx
+        yi = y[i] + sy
+        lim = max_step_fraction * radius[i]
+        # xi - xi is 0 for a finite xi, NaN for an infinite or NaN one
+        plain = ((xi - xi == 0.0) & (yi - yi == 0.0) & (sx * sx + sy * sy <= lim * lim)
+                 & ((not use_top) | (yi <= top - radius[i])) & ((not use_base) | (yi >= 0.0)))
+        care |= not plain
+    return care
+
+
+@exact_simd
+def move(g, a0, a1, p):
+    """x += dt v, y += dt v for grains a0 <= i < a1 (none needing care)."""
+    x, y, vx, vy = g.x, g.y, g.vx, g.vy
+    dt = p.dt
+    for i in range(np.uint64(a0), np.uint64(a1)):
+        x[i] = x[i] + dt * vx[i]
+        y[i] = y[i] + dt * vy[i]
+
+
+@exact_helper
+def widen_bands(g, a0, a1, p, band_range):
+    """Widen each grain's band's displacement ranges with its displacement since the
+    build (after the move)."""
+    x, y, image_x, x_ref, y_ref = g.x, g.y, g.image_x, g.x_ref, g.y_ref
+    period, inv_band_h = p.period, p.inv_band_h
+    top_band = band_range.shape[0] - 1
+    for i in range(np.uint64(a0), np.uint64(a1)):
+        dx = x[i] + image_x[i] * period - x_ref[i]
+        dy = y[i] - y_ref[i]
+        band = min(max(int(y_ref[i] * inv_band_h), 0), top_band)
+        band_range[band, 0] = min(band_range[band, 0], dx)
+        band_range[band, 1] = max(band_range[band, 1], dx)
+        band_range[band, 2] = min(band_range[band, 2], dy)
+        band_range[band, 3] = max(band_range[band, 3], dy)
+
+
+@exact_helper
+def drift_careful(g, a0, a1, p, band_range):
+    """`drift_range` grain by grain, for a block where some grain needs care."""
     x, y, vx, vy, vdy, radius = g.x, g.y, g.vx, g.vy, g.vdy, g.radius
     image_x, x_ref, y_ref = g.image_x, g.x_ref, g.y_ref  # bound before the loop, as above
     period, dt, top, use_top, use_base = p.period, p.dt, p.top, p.use_top, p.use_base

@@ -149,3 +149,73 @@ def test_profile_stride_is_at_most_the_record_interval():
     assert sc.output.profile_stride == 4
     assert scene_from_dict({}).output.profile_stride == 10
     assert scene_from_dict({"output": {"profile_stride": 3}}).output.profile_stride == 3
+
+
+@pytest.mark.skipif(not _jit.NOALIAS, reason="this Numba has no noalias flag: scalar fallback")
+@pytest.mark.parametrize("loop", ["needs_care", "move"])
+def test_the_plain_drift_is_vectorised(loop):
+    from sim.kernels import integrate
+
+    eng = _engine(True)
+    fn = getattr(integrate, loop)
+    options = {k: v for k, v in fn.targetoptions.items() if k not in ("cache", "nopython")}
+    fresh = njit(**options)(fn.py_func)
+    fresh(eng._grains(), 0, 64, eng._params())
+    asm = "".join(fresh.inspect_asm().values())
+    assert len(re.findall(r"\bv(add|mul)pd\s+[^\n]*%ymm", asm)) >= 2
+
+
+def _drift_both_ways(eng: Engine):
+    """The drift of every mobile grain by the plain path (`drift_range`) and by the careful
+    loop, each on its own copy of the state: (status, bad, x, y, vy, band ranges) of each."""
+    from sim.kernels import integrate
+
+    out = []
+    for fn in (integrate.drift_range, integrate.drift_careful):
+        g = eng._grains()
+        g = g._replace(**{k: getattr(g, k).copy() for k in ("x", "y", "vy", "vdy")})
+        bands = eng._work().band_range.copy()
+        integrate.reset_bands(bands)
+        status, bad = fn(g, 0, g.n_mobile, eng._params(), bands)
+        out.append((status, bad, g.x, g.y, g.vy, bands))
+    return out
+
+
+def test_the_plain_and_the_careful_drift_give_the_same_bits():
+    from sim.kernels import integrate
+
+    eng = _engine(True)
+    assert not integrate.needs_care(eng._grains(), 0, eng.state.n_mobile, eng._params())
+    (s1, b1, *plain), (s2, b2, *careful) = _drift_both_ways(eng)
+    assert (s1, b1) == (s2, b2) == (0, -1)
+    for a, b in zip(plain, careful):
+        assert np.array_equal(a, b)
+
+
+@pytest.mark.parametrize("case", ["above the wall", "not finite", "below the base", "too fast"])
+def test_a_grain_needing_care_takes_the_careful_path(case):
+    from sim.kernels import integrate
+    from sim.kernels.status import BELOW_BASE, NONFINITE, OK, TOO_FAST
+
+    eng = _engine(True)
+    s, p, k = eng.state, eng._params(), 37
+    g = eng._grains()
+    if case == "above the wall":
+        g.y[k] = p.top - g.radius[k] - 1e-4
+        g.vy[k] = 0.05 / p.dt * g.radius[k]  # a step of 0.05 R: crosses the wall, not too fast
+    elif case == "not finite":
+        g.vx[k] = np.nan
+    elif case == "below the base":
+        g.y[k] = 1e-4
+        g.vy[k] = -0.05 / p.dt * g.radius[k]
+    else:
+        g.vx[k] = 0.2 / p.dt * g.radius[k]
+    assert integrate.needs_care(g, 0, s.n_mobile, p)
+    (s1, b1, *plain), (s2, b2, *careful) = _drift_both_ways(eng)
+    expected = {"above the wall": OK, "not finite": NONFINITE, "below the base": BELOW_BASE,
+                "too fast": TOO_FAST}[case]
+    assert s1 == s2 == expected and b1 == b2 == (-1 if expected == OK else k)
+    for a, b in zip(plain, careful):
+        assert np.array_equal(a, b, equal_nan=True)
+    if case == "above the wall":  # reflected: below the wall, moving down
+        assert plain[1][k] < p.top - g.radius[k] and plain[2][k] < 0.0
