@@ -237,16 +237,29 @@ def _execute(client, primary: dict[str, RunSpec], followers: dict[str, list[RunS
         futures[fut] = run
         return fut
 
-    for run in primary.values():
+    # Runs are handed to the scheduler only as worker threads free up (`_top_up`): given
+    # all at once, dask assigned two to one worker while the other sat idle until work
+    # stealing moved one (seen for minutes in a 2-worker sweep of runs minutes long); a run
+    # not yet handed out is also simply not started when the sweep is stopped.
+    ready: list[tuple[RunSpec, str | None]] = []  # piles first, then in plan order
+    for run in sorted(primary.values(), key=lambda r: r.role != PILE):
         pile = by_path.get(run.pile) if run.pile else None
         if pile is not None:  # the pile runs in this call (or one equal to it does)
             waiting.setdefault(primary[pile.key].path, []).append(run)
         else:
-            submit(run, run.pile if run.pile and _pile_usable(run.pile) else None)
-    pending = set(futures)
+            ready.append((run, run.pile if run.pile and _pile_usable(run.pile) else None))
+    pending: set = set()
+
+    def top_up():
+        free = _threads(client) - len(pending)
+        while ready and free > 0:
+            pending.add(submit(*ready.pop(0)))
+            free -= 1
+
+    top_up()
     failed = 0
     try:
-        while pending:
+        while pending or ready:
             finished, pending = _wait_some(wait, pending)
             for fut in finished:
                 run = futures[fut]
@@ -260,8 +273,10 @@ def _execute(client, primary: dict[str, RunSpec], followers: dict[str, list[RunS
                                     f"{outcome.reason.splitlines()[-1] if outcome.reason else '?'}")
                 ok = outcome.status == COMPLETED
                 for slope in waiting.pop(run.path, []):  # a pile: its slopes may start
-                    pending.add(submit(slope, slope.pile if ok else None))
+                    ready.append((slope, slope.pile if ok else None))
+                top_up()
                 faults.reached("sweep-outcome")
+            top_up()  # workers may have joined (an external cluster scaling up)
             done = sum(o.status in DONE for o in outcomes)
             display.update(done, _running(client, pending), failed, skipped)
     except KeyboardInterrupt:
@@ -273,6 +288,15 @@ def _execute(client, primary: dict[str, RunSpec], followers: dict[str, list[RunS
     done = sum(o.status in DONE for o in outcomes)
     display.update(done, 0, failed, skipped, force=True)
     display.close()
+
+
+def _threads(client) -> int:
+    """Worker threads of the cluster now (at least 1: a cluster still starting its
+    workers gets one run, the rest as they join)."""
+    try:
+        return max(sum(client.nthreads().values()), 1)
+    except Exception:  # noqa: BLE001 - scheduler busy or gone: the loop notices
+        return 1
 
 
 def _pile_usable(path: str) -> bool:

@@ -238,6 +238,62 @@ def test_cli_interrupt_then_restart_finishes_without_redoing(tmp_path):
     assert all(r["status"] == "completed" for r in resumed)
 
 
+class _Scheduler:
+    """Just enough of a dask client for the sweep loop: two worker threads, tasks that
+    finish one at a time, oldest first, and a count of the tasks it holds at once."""
+
+    def __init__(self, threads=2):
+        self.threads, self.held, self.most_held, self.order = threads, [], 0, []
+
+    def nthreads(self):
+        return {f"w{k}": 1 for k in range(self.threads)}
+
+    def submit(self, fn, run, *args, **kwargs):
+        fut = _Task(run)
+        self.held.append(fut)
+        self.order.append(run.label)
+        self.most_held = max(self.most_held, len(self.held))
+        return fut
+
+    def wait(self, futures, timeout=None, return_when=None):
+        done = self.held.pop(0)
+        done.status = "finished"
+        return {done}, set(futures) - {done}
+
+    def scheduler_info(self):
+        return {"workers": {}}
+
+    def processing(self):
+        return {}
+
+
+class _Task:
+    def __init__(self, run):
+        self.run, self.status, self.key = run, "pending", run.label
+
+    def result(self):
+        return {"status": "completed", "wall_s": 1.0}
+
+
+def test_the_scheduler_never_holds_more_runs_than_worker_threads(tmp_path, monkeypatch):
+    import distributed
+
+    from sim.sweep import runner
+
+    sw = load_sweep(tiny_spec(seeds=3), tmp_path)  # 2 slopes x 3 seeds, from 3 piles
+    todo, _ = plan([sw], tmp_path)
+    fake = _Scheduler(threads=2)
+    monkeypatch.setattr(distributed, "wait", fake.wait)
+    monkeypatch.setattr(distributed, "Event", lambda *a, **k: None)
+    outcomes = []
+    runner._execute(fake, {r.key: r for r in todo}, {}, outcomes,
+                    runner._Display(len(todo), False), 0)
+    assert sorted(o.run.label for o in outcomes) == sorted(r.label for r in todo)
+    assert fake.most_held == 2
+    piles = [k for k, label in enumerate(fake.order) if label.startswith("pile")]
+    assert piles == list(range(len(piles)))  # the piles are handed out first
+
+
 def test_cli_bad_spec_exit_2(tmp_path):
     path = write_toml(tmp_path / "bad.toml", tiny_spec(grid={"beta": [99.0]}))
     res = subprocess.run([sys.executable, "-m", "sim.sweep_cli", str(path), "--out",
