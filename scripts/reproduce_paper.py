@@ -110,29 +110,44 @@ def _steps(run) -> int:
     return int(p["steps"]) + (0 if getattr(run, "pile", None) else int(p["settle_steps"]))
 
 
-def run_all(sweeps: dict, out: Path, scheduler: str | None, workers: int | None) -> list[dict]:
-    """Run the sweeps one after another on one cluster; the cost of each."""
+def run_all(sweeps: dict, out: Path, scheduler: str | None, workers: int | None,
+            setting: str = "") -> list[dict]:
+    """Run the sweeps in one pass on one cluster (the workers go from one sweep's runs to
+    the next's with no idle tail between sweeps); the cost of each sweep. ``wall_s`` of a
+    row is the wall time of the whole pass, named by ``pass``."""
     from sim.sweep import dask_client, run_sweeps
 
-    rows = []
     with dask_client(scheduler, workers) as client:
         address = client.scheduler.address
         n_workers = len(client.scheduler_info().get("workers", {}))
-        for (group, setting), sw in sweeps.items():
-            rep = run_sweeps([sw], scheduler=address, progress=True, out_root=out)
-            done = [o for o in rep.outcomes if o.status == "completed"]
-            rows.append({
-                "sweep": sw.name, "group": group, "setting": setting,
-                "wall_s": rep.wall_s, "workers": n_workers,
-                "computed": sum(getattr(o.run, "role", "run") != "pile" for o in done),
-                "piles": sum(getattr(o.run, "role", "run") == "pile" for o in done),
-                "linked": rep.count("linked"), "skipped": rep.count("skipped"),
-                "failed": [f"{o.run.label}: {o.reason.splitlines()[-1] if o.reason else '?'}"
-                           for o in rep.failed],
-                "core_s": float(sum(o.wall_s for o in done if o.wall_s == o.wall_s)),
-                "steps": int(sum(_steps(o.run) for o in done)),
-            })
+        rep = run_sweeps(list(sweeps.values()), scheduler=address, progress=True,
+                         out_root=out)
+    rows = []
+    for (group, setting_), sw in sweeps.items():
+        mine = [o for o in rep.outcomes if o.run.sweep == sw.name]
+        done = [o for o in mine if o.status == "completed"]
+        rows.append({
+            "sweep": sw.name, "group": group, "setting": setting_,
+            "pass": setting or setting_, "wall_s": rep.wall_s, "workers": n_workers,
+            "computed": sum(getattr(o.run, "role", "run") != "pile" for o in done),
+            "piles": sum(getattr(o.run, "role", "run") == "pile" for o in done),
+            "linked": sum(o.status == "linked" for o in mine),
+            "skipped": sum(o.status == "skipped" for o in mine),
+            "failed": [f"{o.run.label}: {o.reason.splitlines()[-1] if o.reason else '?'}"
+                       for o in mine if o.status not in ("completed", "linked", "skipped")],
+            "core_s": float(sum(o.wall_s for o in done if o.wall_s == o.wall_s)),
+            "steps": int(sum(_steps(o.run) for o in done)),
+        })
     return rows
+
+
+def pass_walls(cost: list[dict]) -> dict[str, float]:
+    """Wall time of each pass (one per setting; a row of an older report without passes
+    is its own)."""
+    walls: dict[str, float] = {}
+    for k, r in enumerate(cost):
+        walls[r.get("pass", f"row {k}")] = r["wall_s"]
+    return walls
 
 
 # ---------------------------------------------------------------------------------------
@@ -291,15 +306,16 @@ def previous_verdicts(path: Path) -> dict:
 
 def cost_table(cost: list[dict], analysis_s: float, total_s: float) -> list[str]:
     lines = ["| sweep | runs computed (piles) | linked / skipped | steps | core-seconds | "
-             "µs a step | wall [s] |", "|---|---|---|---|---|---|---|"]
+             "µs a step | wall of its pass [s] |", "|---|---|---|---|---|---|---|"]
     for r in cost:
         us = 1e6 * r["core_s"] / r["steps"] if r["steps"] else float("nan")
         lines.append(f"| {r['sweep']} | {r['computed']} ({r['piles']}) | {r['linked']} / "
                      f"{r['skipped']} | {r['steps']:.3g} | {r['core_s']:.0f} | "
-                     f"{us:.1f} | {r['wall_s']:.0f} |")
+                     f"{us:.1f} | {r['wall_s']:.0f} ({r.get('pass', 'alone')}) |")
     core = sum(r["core_s"] for r in cost)
     steps = sum(r["steps"] for r in cost)
-    wall = sum(r["wall_s"] for r in cost)
+    walls = pass_walls(cost)
+    wall = sum(walls.values())
     workers = max((r["workers"] for r in cost), default=0)
     us = 1e6 * core / steps if steps else float("nan")
     lines.append(f"| **all sweeps** | {sum(r['computed'] for r in cost)} "
@@ -308,7 +324,9 @@ def cost_table(cost: list[dict], analysis_s: float, total_s: float) -> list[str]
                  f"**{wall:.0f}** |")
     eff = core / (workers * wall) if workers and wall else float("nan")
     return lines + [
-        "", f"Sweeps: {wall:.0f} s wall ({wall / 60:.1f} min) on {workers} worker"
+        "", f"The sweeps of a setting run in one pass (a worker goes from one sweep's runs "
+            f"to the next's): {', '.join(f'{k} {v:.0f} s' for k, v in walls.items())}. "
+            f"Sweeps: {wall:.0f} s wall ({wall / 60:.1f} min) on {workers} worker"
             f"{'s' if workers != 1 else ''} (single-threaded processes, one a core), "
             f"{core:.0f} core-seconds of runs "
             f"(workers busy {eff:.0%} of the wall time); figures, claims and report: "
@@ -486,7 +504,7 @@ def main(argv=None) -> int:
                     continue
             sweeps = load(groups[s], [s], out, mode, overrides, args.seeds)
             if sweeps and not args.no_run:
-                rows = run_all(sweeps, out, scheduler, args.workers)
+                rows = run_all(sweeps, out, scheduler, args.workers, s)
                 cost += rows
                 notes += [f"{r['sweep']}: {len(r['failed'])} runs failed: "
                           + "; ".join(r["failed"]) for r in rows if r["failed"]]

@@ -237,12 +237,20 @@ def _execute(client, primary: dict[str, RunSpec], followers: dict[str, list[RunS
         futures[fut] = run
         return fut
 
-    # Runs are handed to the scheduler only as worker threads free up (`_top_up`): given
+    # Runs are handed to the scheduler only as worker threads free up (`top_up`): given
     # all at once, dask assigned two to one worker while the other sat idle until work
     # stealing moved one (seen for minutes in a 2-worker sweep of runs minutes long); a run
     # not yet handed out is also simply not started when the sweep is stopped.
-    ready: list[tuple[RunSpec, str | None]] = []  # piles first, then in plan order
-    for run in sorted(primary.values(), key=lambda r: r.role != PILE):
+    # Piles first (their slopes wait for them), then the longest runs first, so that the
+    # last runs to finish are short ones and the workers idle little at the end.
+    def order(item):
+        run, pile = item
+        p = run.scene.get("protocol", {})
+        return run.role != PILE, -(int(p.get("steps", 0))
+                                   + (0 if pile else int(p.get("settle_steps", 0))))
+
+    ready: list[tuple[RunSpec, str | None]] = []
+    for run in primary.values():
         pile = by_path.get(run.pile) if run.pile else None
         if pile is not None:  # the pile runs in this call (or one equal to it does)
             waiting.setdefault(primary[pile.key].path, []).append(run)
@@ -251,6 +259,7 @@ def _execute(client, primary: dict[str, RunSpec], followers: dict[str, list[RunS
     pending: set = set()
 
     def top_up():
+        ready.sort(key=order)  # stable: plan order among equals
         free = _threads(client) - len(pending)
         while ready and free > 0:
             pending.add(submit(*ready.pop(0)))

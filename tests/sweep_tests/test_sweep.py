@@ -198,14 +198,16 @@ def _sigint_deliverable():
 def test_cli_interrupt_then_restart_finishes_without_redoing(tmp_path):
     """Deterministic (sim.faults): the long runs hold at step 1000 until they are asked to
     stop, and the client interrupts itself (SIGINT) once the second run has finished, so
-    that some runs are complete and the others in progress or not started, every time."""
+    that some runs are complete and the others in progress or not started, every time.
+    Three workers: the long runs are handed out first (longest first) and hold two of them,
+    the short ones run one after the other on the third."""
     spec = tiny_spec(name="intr", seeds=2, grid={"beta": [22.0]}, settle_once=False,
                      variants=[{"name": "short", "set": {"protocol": {"steps": 200}}},
                                {"name": "long", "set": {"protocol": {"steps": 2000}}}])
     path = write_toml(tmp_path / "intr.toml", spec)
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "sim.sweep_cli", str(path), "--out", str(out),
-           "--workers", "2"]
+           "--workers", "3"]
     with _sigint_deliverable() as before:
         try:
             res = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env={
@@ -292,6 +294,22 @@ def test_the_scheduler_never_holds_more_runs_than_worker_threads(tmp_path, monke
     assert fake.most_held == 2
     piles = [k for k, label in enumerate(fake.order) if label.startswith("pile")]
     assert piles == list(range(len(piles)))  # the piles are handed out first
+
+
+def test_the_longest_runs_are_handed_out_first(tmp_path, monkeypatch):
+    import distributed
+
+    from sim.sweep import runner
+
+    spec = tiny_spec(seeds=1, grid={"beta": [22.0]}, settle_once=False,
+                     variants=[{"name": f"n{n}", "set": {"protocol": {"steps": n}}}
+                               for n in (200, 800, 400)])
+    todo, _ = plan([load_sweep(spec, tmp_path)], tmp_path)
+    fake = _Scheduler(threads=1)
+    monkeypatch.setattr(distributed, "wait", fake.wait)
+    monkeypatch.setattr(distributed, "Event", lambda *a, **k: None)
+    runner._execute(fake, {r.key: r for r in todo}, {}, [], runner._Display(3, False), 0)
+    assert [label.split("_")[0] for label in fake.order] == ["n800", "n400", "n200"]
 
 
 def test_cli_bad_spec_exit_2(tmp_path):
