@@ -136,12 +136,17 @@ def test_kicks_without_a_profile_sample_are_vectorised(kick):
     from sim.kernels import integrate
 
     eng = _engine(True)
-    fn = getattr(integrate, kick)
+    asm = _fresh_asm(getattr(integrate, kick), eng._law(), eng._grains(), 0, 64, eng._params())
+    assert len(re.findall(r"\bv(add|mul)pd\s+[^\n]*%ymm", asm)) >= 4
+
+
+def _fresh_asm(fn, *args) -> str:
+    """The machine code of kernel `fn` compiled afresh with its own options for `args`
+    (a kernel loaded from the cache has no assembly to show)."""
     options = {k: v for k, v in fn.targetoptions.items() if k not in ("cache", "nopython")}
     fresh = njit(**options)(fn.py_func)
-    fresh(eng._law(), eng._grains(), 0, 64, eng._params())
-    asm = "".join(fresh.inspect_asm().values())
-    assert len(re.findall(r"\bv(add|mul)pd\s+[^\n]*%ymm", asm)) >= 4
+    fresh(*args)
+    return "".join(fresh.inspect_asm().values())
 
 
 def test_profile_stride_is_at_most_the_record_interval():
@@ -157,11 +162,7 @@ def test_the_plain_drift_is_vectorised(loop):
     from sim.kernels import integrate
 
     eng = _engine(True)
-    fn = getattr(integrate, loop)
-    options = {k: v for k, v in fn.targetoptions.items() if k not in ("cache", "nopython")}
-    fresh = njit(**options)(fn.py_func)
-    fresh(eng._grains(), 0, 64, eng._params())
-    asm = "".join(fresh.inspect_asm().values())
+    asm = _fresh_asm(getattr(integrate, loop), eng._grains(), 0, 64, eng._params())
     assert len(re.findall(r"\bv(add|mul)pd\s+[^\n]*%ymm", asm)) >= 2
 
 
