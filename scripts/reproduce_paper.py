@@ -117,6 +117,7 @@ def run_all(sweeps: dict, out: Path, scheduler: str | None, workers: int | None,
     row is the wall time of the whole pass, named by ``pass``."""
     from sim.sweep import dask_client, run_sweeps
 
+    started = time.strftime("%Y-%m-%d %H:%M")
     with dask_client(scheduler, workers) as client:
         address = client.scheduler.address
         n_workers = len(client.scheduler_info().get("workers", {}))
@@ -128,7 +129,8 @@ def run_all(sweeps: dict, out: Path, scheduler: str | None, workers: int | None,
         done = [o for o in mine if o.status == "completed"]
         rows.append({
             "sweep": sw.name, "group": group, "setting": setting_,
-            "pass": setting or setting_, "wall_s": rep.wall_s, "workers": n_workers,
+            "pass": f"{setting or setting_}, {started}", "wall_s": rep.wall_s,
+            "workers": n_workers,
             "computed": sum(getattr(o.run, "role", "run") != "pile" for o in done),
             "piles": sum(getattr(o.run, "role", "run") == "pile" for o in done),
             "linked": sum(o.status == "linked" for o in mine),
@@ -137,8 +139,30 @@ def run_all(sweeps: dict, out: Path, scheduler: str | None, workers: int | None,
                        for o in mine if o.status not in ("completed", "linked", "skipped")],
             "core_s": float(sum(o.wall_s for o in done if o.wall_s == o.wall_s)),
             "steps": int(sum(_steps(o.run) for o in done)),
+            "date": started,
         })
+    log_cost(out, rows)
     return rows
+
+
+#: Every pass that ran sweeps into a run folder, its cost rows in the order they ran: what
+#: the runs there cost, for a later call that only reads them (`--no-run`).
+COST_LOG = "reproduce_cost.json"
+
+
+def log_cost(out: Path, rows: list[dict]) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = out / (COST_LOG + ".tmp")
+    tmp.write_text(json.dumps(logged_cost(out) + rows, indent=1, default=_json_default))
+    tmp.replace(out / COST_LOG)
+
+
+def logged_cost(out: Path) -> list[dict]:
+    try:
+        rows = json.loads((out / COST_LOG).read_text())
+    except (OSError, ValueError):
+        return []
+    return rows if isinstance(rows, list) else []
 
 
 def pass_walls(cost: list[dict]) -> dict[str, float]:
@@ -304,7 +328,8 @@ def previous_verdicts(path: Path) -> dict:
             **{c["key"]: c["verdict"] for c in rows}}
 
 
-def cost_table(cost: list[dict], analysis_s: float, total_s: float) -> list[str]:
+def cost_table(cost: list[dict], analysis_s: float, total_s: float,
+               logged: bool = False) -> list[str]:
     lines = ["| sweep | runs computed (piles) | linked / skipped | steps | core-seconds | "
              "µs a step | wall of its pass [s] |", "|---|---|---|---|---|---|---|"]
     for r in cost:
@@ -323,31 +348,52 @@ def cost_table(cost: list[dict], analysis_s: float, total_s: float) -> list[str]
                  f"{sum(r['skipped'] for r in cost)} | {steps:.3g} | {core:.0f} | {us:.1f} | "
                  f"**{wall:.0f}** |")
     eff = core / (workers * wall) if workers and wall else float("nan")
+    passes = [k for k in walls if not k.startswith("row ")]
+    how = (f"The sweeps of a setting run in one pass (a worker goes from one sweep's runs "
+           f"to the next's): {', '.join(f'{k}: {walls[k]:.0f} s' for k in passes)}. "
+           if passes else "Each sweep ran as a pass of its own (the logged runs predate "
+                          "one pass a setting). ")
+    total = (f"figures, claims and report from the finished runs (this call): "
+             f"{analysis_s:.0f} s; **sweeps {wall / 60:.1f} min**" if logged else
+             f"figures, claims and report: {analysis_s:.0f} s; **total {total_s:.0f} s = "
+             f"{total_s / 60:.1f} min**")
     return lines + [
-        "", f"The sweeps of a setting run in one pass (a worker goes from one sweep's runs "
-            f"to the next's): {', '.join(f'{k} {v:.0f} s' for k, v in walls.items())}. "
+        "", how +
             f"Sweeps: {wall:.0f} s wall ({wall / 60:.1f} min) on {workers} worker"
             f"{'s' if workers != 1 else ''} (single-threaded processes, one a core), "
             f"{core:.0f} core-seconds of runs "
-            f"(workers busy {eff:.0%} of the wall time); figures, claims and report: "
-            f"{analysis_s:.0f} s; **total {total_s:.0f} s = {total_s / 60:.1f} min**. "
+            f"(workers busy {eff:.0%} of the wall time); {total}. "
             f"Steps: settling and measured integration steps computed (a run started from a "
             f"settled pile does not settle again); µs a step: core-seconds over steps, the "
             f"machine's cost of one step of these scenes in the sweep (2000-odd grains)."]
 
 
+def run_commits(runs: dict) -> str:
+    """The commits the runs were computed at (each file's ``software_commit``)."""
+    commits = set()
+    for groups in runs.values():
+        for ds in groups.values():
+            if ds is not None:
+                commits.add(str(ds.attrs.get("software_commit", "")) or "?")
+    if "?" in commits or not commits:  # a group whose runs differ (or record none)
+        return "several commits (each file's `software_commit`)"
+    names = sorted(c[:7] + ("-dirty" if c.endswith("-dirty") else "") for c in commits)
+    return ("commit " if len(names) == 1 else "commits ") + ", ".join(names)
+
+
 def write_report(path: Path, mode: str, out: Path, runs: dict, made: dict, measured: dict,
                  cost: list[dict], notes: list[str], previous: dict, started: float,
-                 analysis_s: float, skipped: list[str]):
+                 analysis_s: float, skipped: list[str], logged: bool = False):
     from analysis import claims as cl
     from analysis import windows
 
     params = {s: parameters_text(runs[s], s) for s in measured}
     total_s = time.perf_counter() - started
     lines = [f"# Reproduction report: Hirshfeld & Rapaport (1997), {mode} mode", "",
-             f"Commit {_commit()}; runs in `{out.name}/`; written "
-             f"{time.strftime('%Y-%m-%d %H:%M')} by `python scripts/reproduce_paper.py"
-             f"{' --quick' if mode == 'quick' else ''}`.", ""]
+             f"Written at commit {_commit()} {time.strftime('%Y-%m-%d %H:%M')} by `python "
+             f"scripts/reproduce_paper.py{' --quick' if mode == 'quick' else ''}"
+             f"{' --no-run' if logged else ''}`; runs in `{out.name}/`, computed at "
+             f"{run_commits(runs)}.", ""]
     if mode == "quick":
         lines += ["> **Quick mode**: small scenes (about 400 grains, L = 25) and short runs: "
                   "the pipeline is exercised, the physics is not converged; the verdicts "
@@ -420,17 +466,21 @@ def write_report(path: Path, mode: str, out: Path, runs: dict, made: dict, measu
         lines.append(f"| Fig. {n} | " + " | ".join(cells) + " |")
     lines += ["", "Each figure is `analysis.figures.figNN` (also `chute-analyze figure N "
               "RUNS`) on the runs of its sweep.", "", "## Cost", ""]
+    if logged:
+        lines += [("This call ran no sweep (`--no-run`); the cost below is that of the passes "
+                   f"that computed the runs in `{out.name}/`, as logged there (`{COST_LOG}`)." if cost else
+                   "No sweep was run by this call (`--no-run`), and the run folder has no "
+                   "log of what its runs cost."), ""]
     if cost:
-        lines += cost_table(cost, analysis_s, total_s)
-    else:
-        lines.append("No sweep was run by this call (`--no-run`).")
+        lines += cost_table(cost, analysis_s, total_s, logged)
     lines += ["", "## Windows and thresholds", ""]
     lines += [f"- {name}: {text}" for name, text in windows.RULES.items()]
     if notes:
         lines += ["", "## Notes", ""] + [f"- {n}" for n in notes]
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines) + "\n")
-    doc = {"mode": mode, "commit": _commit(), "parameters": params,
+    doc = {"mode": mode, "commit": _commit(), "run_commits": run_commits(runs),
+           "cost_logged": logged, "parameters": params,
            "claims": [{**c.to_json(), "setting": s} for s in measured for c in measured[s]],
            "figures": made, "cost": cost, "analysis_s": analysis_s, "total_s": total_s,
            "notes": notes, "rules": windows.RULES}
@@ -485,6 +535,7 @@ def main(argv=None) -> int:
     cost: list[dict] = []
     notes: list[str] = []
     runs, made, measured, groups = {}, {}, {}, {}
+    names: set[str] = set()  # the sweeps of this call
     analysis_s = 0.0
     # The paper's parameters first; the shifted slopes then for the groups that need them,
     # on one local cluster for both (unless a scheduler is given or nothing is run).
@@ -503,6 +554,7 @@ def main(argv=None) -> int:
                 if not groups[s]:
                     continue
             sweeps = load(groups[s], [s], out, mode, overrides, args.seeds)
+            names |= {sw.name for sw in sweeps.values()}
             if sweeps and not args.no_run:
                 rows = run_all(sweeps, out, scheduler, args.workers, s)
                 cost += rows
@@ -513,10 +565,13 @@ def main(argv=None) -> int:
             made[s] = draw(runs[s], args.figures, s, notes)
             measured[s] = measure(runs[s], s, notes)
             analysis_s += time.perf_counter() - t0
+    logged = args.no_run and not cost
+    if logged:  # this call computed nothing: what computing these sweeps cost, as logged
+        cost = [r for r in logged_cost(out) if r.get("sweep") in names]
     skipped = [g for g in args.only if "shifted" in groups and g not in groups["shifted"]]
     previous = previous_verdicts(report.with_suffix(".json"))
     write_report(report, mode, out, runs, made, measured, cost, notes, previous, started,
-                 analysis_s, skipped)
+                 analysis_s, skipped, logged)
     for s in runs:
         for ds in runs[s].values():
             if ds is not None:

@@ -93,6 +93,20 @@ def test_reproduce_paper_quick_writes_both_settings_and_the_report(tmp_path):
     needed = rp.needed_groups(paper, ["beta", "rotation"])
     shifted = {c["key"] for c in doc["claims"] if c["setting"] == "shifted"}
     assert shifted == {c.key for c in paper if rp.GROUP_OF_CLAIM[c.key] in needed}
+    # every pass logged its cost in the run folder; a call that runs nothing reports the
+    # logged cost of the sweeps it reads (the first call's computing rows among them)
+    log = json.loads((tmp_path / "runs" / rp.COST_LOG).read_text())
+    first = {r["sweep"]: r for r in log if r["computed"] > 0}
+    assert {"beta", "beta_shifted", "rotation"} <= set(first)
+    again, _, _ = _run(tmp_path, "--only", "beta", "--no-run", "--shifted", "all")
+    assert again.returncode == 0, again.stderr[-3000:]
+    doc = json.loads(report.with_suffix(".json").read_text())
+    assert doc["cost_logged"] and "computed at commit" in report.read_text()
+    assert "This call ran no sweep (`--no-run`)" in report.read_text()
+    rows = [r for r in doc["cost"] if r["computed"] > 0]
+    assert {r["sweep"] for r in rows} == {"beta", "beta_shifted"}
+    assert {r["sweep"]: r["core_s"] for r in rows} == {
+        k: first[k]["core_s"] for k in ("beta", "beta_shifted")}
     assert ("not needed" in text) == (len(needed) < 2)
 
 
