@@ -310,8 +310,9 @@ def parameters_text(runs: dict, setting: str) -> str:
 
 
 def previous_verdicts(path: Path) -> dict:
-    """{key: verdict} of a report already at `path` (this script's JSON, or the first
-    reproduction's list of rows)."""
+    """The verdicts of a report already at `path`, setting by setting: {"_source": what it
+    was, column label: {key: verdict}} (this script's JSON, or the first reproduction's
+    list of rows); {} when there is none."""
     if not path.exists():
         return {}
     try:
@@ -319,13 +320,18 @@ def previous_verdicts(path: Path) -> dict:
     except (OSError, ValueError):
         return {}
     if isinstance(data, list):  # the first reproduction
-        return {"_source": FIRST_SLOPES, **{FIRST_REPRODUCTION[r["claim"]]: r["verdict"]
-                                            for r in data if r.get("claim") in
-                                            FIRST_REPRODUCTION}}
-    rows = [c for c in data.get("claims", []) if c.get("setting") == "shifted"]
-    src = data.get("parameters", {}).get("shifted", "")
-    return {"_source": f"the previous report's shifted slopes ({src})",
-            **{c["key"]: c["verdict"] for c in rows}}
+        return {"_source": f"the first reproduction ({FIRST_SLOPES})",
+                "previous, shifted slopes": {FIRST_REPRODUCTION[r["claim"]]: r["verdict"]
+                                             for r in data if r.get("claim") in
+                                             FIRST_REPRODUCTION}}
+    out = {"_source": f"commit {str(data.get('commit', '?'))[:7]}, runs computed at "
+                      f"{data.get('run_commits', 'commits it does not name')}"}
+    for setting in SETTINGS:
+        rows = {c["key"]: c["verdict"] for c in data.get("claims", [])
+                if c.get("setting") == setting}
+        if rows:
+            out[f"previous, {SETTING_TEXT[setting]}"] = rows
+    return out if len(out) > 1 else {}
 
 
 def cost_table(cost: list[dict], analysis_s: float, total_s: float,
@@ -448,15 +454,18 @@ def write_report(path: Path, mode: str, out: Path, runs: dict, made: dict, measu
                 lines.append(f"- {SETTING_TEXT[s]}: **{c.verdict}**. {c.measured}")
         lines += ["", f"  Rule: {first.rule}", ""]
     if previous:
+        before = [c for c in previous if c != "_source"]
         lines += ["## What changed since the previous report", "",
-                  f"The previous report ({previous['_source']}) against this one:", "",
-                  "| claim | previous | " + " | ".join(SETTING_TEXT[s] for s in measured)
-                  + " |", "|---|---|" + "---|" * len(measured)]
+                  f"The previous report at this path ({previous['_source']}) against this "
+                  "one:", "", "| claim | " + " | ".join(before) + " | "
+                  + " | ".join(SETTING_TEXT[s] for s in measured) + " |",
+                  "|---|" + "---|" * (len(before) + len(measured))]
         for k in keys:
             first = next(by_key[s][k] for s in measured if k in by_key[s])
-            lines.append(f"| {_cell(first.claim)} | {previous.get(k, 'not measured')} | "
-                         + " | ".join(by_key[s][k].verdict if k in by_key[s] else "not run"
-                                      for s in measured) + " |")
+            lines.append(f"| {_cell(first.claim)} | "
+                         + " | ".join(previous[c].get(k, "not measured") for c in before)
+                         + " | " + " | ".join(by_key[s][k].verdict if k in by_key[s]
+                                              else "not run" for s in measured) + " |")
         lines.append("")
     lines += ["## Figures", "", "| figure | " + " | ".join(SETTING_TEXT[s] for s in measured)
               + " |", "|---|" + "---|" * len(measured)]
