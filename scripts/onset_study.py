@@ -116,19 +116,15 @@ COST_LOG = "onset_cost.json"
 
 
 def log_cost(out: Path, row: dict) -> None:
-    rows = logged_cost(out) + [row]
-    out.mkdir(parents=True, exist_ok=True)
-    tmp = out / (COST_LOG + ".tmp")
-    tmp.write_text(json.dumps(rows, indent=1))
-    tmp.replace(out / COST_LOG)
+    from reproduce_paper import log_cost as append  # the one log format of both scripts
+
+    append(out, [row], COST_LOG)
 
 
 def logged_cost(out: Path) -> list[dict]:
-    try:
-        rows = json.loads((out / COST_LOG).read_text())
-    except (OSError, ValueError):
-        return []
-    return rows if isinstance(rows, list) else []
+    from reproduce_paper import logged_cost as read
+
+    return read(out, COST_LOG)
 
 
 def study(spec_name: str, out: Path, mode: str, variants: list[str] | None, rounds: int,

@@ -116,6 +116,7 @@ def run_all(sweeps: dict, out: Path, scheduler: str | None, workers: int | None,
     the next's with no idle tail between sweeps); the cost of each sweep. ``wall_s`` of a
     row is the wall time of the whole pass, named by ``pass``."""
     from sim.sweep import dask_client, run_sweeps
+    from sim.sweep.runner import DONE
 
     started = time.strftime("%Y-%m-%d %H:%M")
     with dask_client(scheduler, workers) as client:
@@ -136,7 +137,7 @@ def run_all(sweeps: dict, out: Path, scheduler: str | None, workers: int | None,
             "linked": sum(o.status == "linked" for o in mine),
             "skipped": sum(o.status == "skipped" for o in mine),
             "failed": [f"{o.run.label}: {o.reason.splitlines()[-1] if o.reason else '?'}"
-                       for o in mine if o.status not in ("completed", "linked", "skipped")],
+                       for o in mine if o.status not in DONE],
             "core_s": float(sum(o.wall_s for o in done if o.wall_s == o.wall_s)),
             "steps": int(sum(_steps(o.run) for o in done)),
             "date": started,
@@ -150,16 +151,20 @@ def run_all(sweeps: dict, out: Path, scheduler: str | None, workers: int | None,
 COST_LOG = "reproduce_cost.json"
 
 
-def log_cost(out: Path, rows: list[dict]) -> None:
+def log_cost(out: Path, rows: list[dict], name: str = COST_LOG) -> None:
+    """Append cost rows to the log `name` in run folder `out` (also scripts/onset_study.py,
+    under a name of its own)."""
     out.mkdir(parents=True, exist_ok=True)
-    tmp = out / (COST_LOG + ".tmp")
-    tmp.write_text(json.dumps(logged_cost(out) + rows, indent=1, default=_json_default))
-    tmp.replace(out / COST_LOG)
+    tmp = out / (name + ".tmp")
+    tmp.write_text(json.dumps(logged_cost(out, name) + rows, indent=1,
+                              default=_json_default))
+    tmp.replace(out / name)
 
 
-def logged_cost(out: Path) -> list[dict]:
+def logged_cost(out: Path, name: str = COST_LOG) -> list[dict]:
+    """The rows of the log `name` in `out` ([] when there is none or it is unreadable)."""
     try:
-        rows = json.loads((out / COST_LOG).read_text())
+        rows = json.loads((out / name).read_text())
     except (OSError, ValueError):
         return []
     return rows if isinstance(rows, list) else []
