@@ -6,7 +6,8 @@ gives,
 for each variant (with or without the transverse force): its parameter namedtuple, a
 ``VARIANTS`` entry with ``rotates`` (does it apply torques), ``n_out`` (rows of force terms
 a pair leaves in the block buffer), ``block`` (the law over a block of pairs), ``add_i``,
-``add_j`` (add a pair's terms to its grains), ``scalar`` (None, or a plain loop over pairs
+``add_j`` (add a pair's terms to its grains), ``load_i``, ``sum_i``, ``store_i`` (``add_i``
+in three steps, to hold a grain's sums in registers over several pairs), ``scalar`` (None, or a plain loop over pairs
 that adds to the grains directly, for a law too cheap to gain from the block pass),
 ``energy`` (a pair's elastic energy and the power its forces dissipate); and, for the
 whole law, ``N_CONSTANTS`` and ``pair_constants`` (what the pair-list build stores per
@@ -40,6 +41,18 @@ def add_i(law, g, src, t, stride, i):
 
 def add_j(law, g, src, t, stride, j):
     """... and to its second grain, j."""
+
+
+def load_i(law, g, i):
+    """Grain i's force (and torque) sums, as a tuple for `sum_i`."""
+
+
+def sum_i(law, acc, src, t, stride):
+    """acc plus pair column t of src: what `add_i` adds, kept in registers."""
+
+
+def store_i(law, g, i, acc):
+    """Write sums from `load_i` / `sum_i` back to grain i."""
 
 
 def rotates(law):
@@ -88,6 +101,24 @@ def _add_i(law, g, src, t, stride, i):
 def _add_j(law, g, src, t, stride, j):
     fn = law_module(law)[1].add_j
     return lambda law, g, src, t, stride, j: fn(g, src, t, stride, j)
+
+
+@overload(load_i, inline="always")
+def _load_i(law, g, i):
+    fn = law_module(law)[1].load_i
+    return lambda law, g, i: fn(g, i)
+
+
+@overload(sum_i, inline="always")
+def _sum_i(law, acc, src, t, stride):
+    fn = law_module(law)[1].sum_i
+    return lambda law, acc, src, t, stride: fn(acc, src, t, stride)
+
+
+@overload(store_i, inline="always")
+def _store_i(law, g, i, acc):
+    fn = law_module(law)[1].store_i
+    return lambda law, g, i, acc: fn(g, i, acc)
 
 
 @overload(rotates, inline="always")

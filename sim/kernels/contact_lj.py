@@ -151,12 +151,32 @@ def frictional_block(law, g, pairs, b0, m, deep2, buf):
     return deep
 
 
+# A pair's terms on its first grain i go through `load_i` / `sum_i` / `store_i`, so that
+# the scatter can hold grain i's sums in registers over a run of pairs with the same i
+# (`sim.kernels.forces.add_block`); `add_i` is the three in one.
+@inline
+def frictional_load_i(g, i):
+    """Grain i's force and torque sums, to add pair terms to."""
+    return g.fx[i], g.fy[i], g.torque[i]
+
+
+@inline
+def frictional_sum_i(acc, src, t, stride):
+    """acc (`frictional_load_i`) plus the terms in column t of src (rows `stride` apart)."""
+    fx, fy, torque = acc
+    return (fx + src[GX * stride + t], fy + src[GY * stride + t],
+            torque - src[AI * stride + t] * src[FT * stride + t])
+
+
+@inline
+def frictional_store_i(g, i, acc):
+    g.fx[i], g.fy[i], g.torque[i] = acc
+
+
 @inline
 def frictional_add_i(g, src, t, stride, i):
     """Add the terms in column t of src (rows `stride` apart) to grain i."""
-    g.fx[i] += src[GX * stride + t]
-    g.fy[i] += src[GY * stride + t]
-    g.torque[i] -= src[AI * stride + t] * src[FT * stride + t]
+    frictional_store_i(g, i, frictional_sum_i(frictional_load_i(g, i), src, t, stride))
 
 
 @inline
@@ -184,9 +204,24 @@ def frictionless_block(law, g, pairs, b0, m, deep2, buf):
 
 
 @inline
+def frictionless_load_i(g, i):
+    return g.fx[i], g.fy[i]
+
+
+@inline
+def frictionless_sum_i(acc, src, t, stride):
+    fx, fy = acc
+    return fx + src[GX * stride + t], fy + src[GY * stride + t]
+
+
+@inline
+def frictionless_store_i(g, i, acc):
+    g.fx[i], g.fy[i] = acc
+
+
+@inline
 def frictionless_add_i(g, src, t, stride, i):
-    g.fx[i] += src[GX * stride + t]
-    g.fy[i] += src[GY * stride + t]
+    frictionless_store_i(g, i, frictionless_sum_i(frictionless_load_i(g, i), src, t, stride))
 
 
 @inline
@@ -259,11 +294,14 @@ def frictionless_energy(law, dx, dy, r2, dvx, dvy, w_i, w_j, sig2, frac):
 
 
 FRICTIONAL = SimpleNamespace(rotates=True, n_out=5, block=frictional_block,
-                             add_i=frictional_add_i, add_j=frictional_add_j, scalar=None,
-                             energy=frictional_energy)
+                             add_i=frictional_add_i, add_j=frictional_add_j,
+                             load_i=frictional_load_i, sum_i=frictional_sum_i,
+                             store_i=frictional_store_i, scalar=None, energy=frictional_energy)
 FRICTIONLESS = SimpleNamespace(rotates=False, n_out=2, block=frictionless_block,
                                add_i=frictionless_add_i, add_j=frictionless_add_j,
-                               scalar=frictionless_scalar, energy=frictionless_energy)
+                               load_i=frictionless_load_i, sum_i=frictionless_sum_i,
+                               store_i=frictionless_store_i, scalar=frictionless_scalar,
+                               energy=frictionless_energy)
 VARIANTS = {LJFrictional: FRICTIONAL, LJFrictionless: FRICTIONLESS}
 
 

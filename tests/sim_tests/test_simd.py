@@ -70,10 +70,14 @@ def test_block_pass_compiled_scalar_gives_the_same_forces(rotation):
 
 
 def test_forces_of_the_block_loop_are_those_of_a_pair_by_pair_loop():
-    """Block boundaries change nothing: all pairs in one call or pair by pair."""
+    """Block boundaries change nothing: all pairs in one call or pair by pair. In blocks,
+    the scatter holds a grain's sums in registers over its run of pairs (`add_block`); one
+    pair a call, every term goes through memory."""
     eng = _engine(True)
     law, g, pairs, split = eng._law(), eng._grains(), eng._pairs(), eng._split()
     n = int(pairs.count[0])
+    first = pairs.i[:n]
+    assert np.mean(first[1:] == first[:-1]) > 0.3  # runs of pairs sharing their first grain
     forces = []
     for step in (n, 1):
         for a in (g.fx, g.fy, g.torque):
