@@ -19,7 +19,7 @@ from sim.kernels import contact
 from sim.kernels import status as st
 from sim.kernels.advance import advance, contact_forces
 from sim.kernels.integrate import (LAYER_AREA, LAYER_COUNT, LAYER_LARGE, LAYER_OMEGA, LAYER_VX,
-                                   N_LAYER_SUMS, n_grain_blocks)
+                                   N_LAYER_SUMS, n_grain_blocks, store_bands)
 from sim.kernels.layout import BLOCK, Cells, Grains, Pairs, Params, Serial, Split, Work
 from sim.kernels.neighbors import build_pairs, cell_width
 from sim.kernels.observe import max_overlap, surface_height
@@ -97,6 +97,7 @@ class Engine:
         self._n_pairs = np.zeros(1, np.int64)
         self._x_ref = np.zeros(self.state.n_mobile)
         self._y_ref = np.zeros(self.state.n_mobile)
+        self._band_ref = np.zeros(self.state.n_mobile, np.int32)
         self._disp_range = np.zeros(2)  # half range of displacements since the build
         # height bands of the rebuild criterion (sim.kernels.integrate.rebuild_range): at
         # least the largest contact distance + 2 skins high; "global" is a single band
@@ -223,6 +224,7 @@ class Engine:
         m = s.n_mobile
         self._x_ref[:] = s.x[:m] + s.image_x[:m] * self.scene.chute.length
         self._y_ref[:] = s.y[:m]
+        store_bands(g, self._inv_band_h, self._band_range.shape[0] - 1)
         self._disp_range[:] = 0.0
         self.rebuilds += 1
 
@@ -254,7 +256,8 @@ class Engine:
     # unsorted one, which fails if an array is missing here). species stays in grain-id order.
     _STATE_PER_GRAIN = ("x", "y", "vx", "vy", "fx", "fy", "image_x", "radius", "inv_mass",
                         "is_large", "omega", "torque", "inv_inertia")
-    _ENGINE_PER_GRAIN = ("_grain_area", "_vdx", "_vdy", "_wd", "_x_ref", "_y_ref")
+    _ENGINE_PER_GRAIN = ("_grain_area", "_vdx", "_vdy", "_wd", "_x_ref", "_y_ref",
+                         "_band_ref")
 
     def in_grain_order(self, values: np.ndarray) -> np.ndarray:
         """A per-grain array of the storage (mobile part) in grain-id order (a new array)."""
@@ -291,8 +294,8 @@ class Engine:
         return Grains(s.x, s.y, s.vx, s.vy, s.omega if rot else _EMPTY, s.fx, s.fy,
                       s.torque if rot else _EMPTY, self._vdx, self._vdy,
                       self._wd if rot else _EMPTY, s.image_x, self._x_ref, self._y_ref,
-                      s.radius, s.inv_mass, s.inv_inertia if rot else _EMPTY, s.is_large,
-                      self._grain_area, s.n_mobile)
+                      self._band_ref, s.radius, s.inv_mass, s.inv_inertia if rot else _EMPTY,
+                      s.is_large, self._grain_area, s.n_mobile)
 
     def _pairs(self) -> Pairs:
         return Pairs(self._pair_i, self._pair_j, self._pair_shift, self._pair_rc2,

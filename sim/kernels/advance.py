@@ -30,7 +30,7 @@ from numba.extending import overload
 
 from sim.kernels._jit import kernel
 from sim.kernels.forces import pair_forces, zero_forces
-from sim.kernels.integrate import kick_drift
+from sim.kernels.integrate import kick_drift, store_bands
 from sim.kernels.neighbors import build_pairs, store_reference
 from sim.kernels.layout import Split
 from sim.kernels.parallel import build_pairs_parallel, forces_parallel, kick_drift_parallel
@@ -127,6 +127,7 @@ def finish_rebuild(n_pairs, g, pairs, split, p, w, step):
         pairs.count[0] = 0
         return True
     store_reference(g, p.period)
+    store_bands(g, p.inv_band_h, w.band_range.shape[0] - 1)
     w.disp_range[0] = 0.0
     w.disp_range[1] = 0.0
     return False

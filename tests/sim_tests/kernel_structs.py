@@ -13,6 +13,7 @@ def grains(x, y, radius, n_mobile, **given) -> Grains:
     n = x.size
     fields = {f: np.zeros(n) for f in Grains._fields if f != "n_mobile"}
     fields["image_x"] = np.zeros(n, np.int64)
+    fields["band_ref"] = np.zeros(n, np.int32)
     fields.update(x=x, y=y, radius=radius, n_mobile=n_mobile, **given)
     return Grains(**fields)
 

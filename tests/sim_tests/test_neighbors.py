@@ -34,6 +34,13 @@ def _contacts(eng: Engine):
     return set(brute_force_pairs(s.x, s.y, s.radius, s.n_mobile, eng.scene.chute.length, 0.0))
 
 
+def _bands_of_the_build(eng: Engine):
+    """The rebuild band of each mobile grain's height at the last build, by the definition
+    (the drift reads the stored eng._band_ref instead)."""
+    top = eng._band_range.shape[0] - 1
+    return np.clip((eng._y_ref * eng._inv_band_h).astype(np.int64), 0, top)
+
+
 def test_list_between_rebuilds_holds_every_contact_in_a_sheared_flow():
     """The midrange rebuild criterion never lets a contact go unlisted."""
     eng = Engine(scene_from_dict(small_scene_data(protocol={"beta_deg": 25.0})))
@@ -60,11 +67,13 @@ def test_local_rebuild_criterion_never_misses_a_contact(sections):
     assert eng.scene.neighbor.rebuild_criterion == "local" and eng._band_range.shape[0] > 3
     eng.advance(600)
     eng.tilt()
-    rebuilds = eng.rebuilds
+    rebuilds, sorts = eng.rebuilds, eng.step // eng.scene.neighbor.sort_interval
     for _ in range(300):
         eng.advance(3)
         assert _contacts(eng) <= _engine_pairs(eng)
+        np.testing.assert_array_equal(eng._band_ref, _bands_of_the_build(eng))
     assert eng.rebuilds > rebuilds  # the criterion was exercised, not just the first list
+    assert eng.step // eng.scene.neighbor.sort_interval > sorts  # and a re-sort of the grains
     if not eng.scene.chute.base:  # the grains fell below the bands' origin
         assert eng.state.y[: eng.state.n_mobile].min() < 0.0
 
