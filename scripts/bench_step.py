@@ -175,6 +175,9 @@ def main(argv=None):
     glob = {"neighbor": {"rebuild_criterion": "global"}}
     first = {"neighbor": {"sort_interval": 0}}  # the first kernels: storage left as placed
     every_step = {"output": {"profile_stride": 1}}
+    # the scene most of the paper's sweep steps run: a steep slope at the sweeps' dt, where
+    # the pair list is rebuilt ~3x as often as in the base scene
+    sweep = {"protocol": {"beta_deg": 28.0, "dt": 0.0015}}
     variants = [("b20 rotation", base, False), ("b20 no rotation", norot, False),
                 ("b20 rotation before", merge(base, first), True),
                 ("b20 no rotation before", merge(norot, first), True),
@@ -184,7 +187,9 @@ def main(argv=None):
                 ("b20 rotation every-step profiles", merge(base, every_step), False),
                 ("b20 rotation global", merge(base, glob), False),
                 ("b20 no rotation global", merge(norot, glob), False),
-                ("b20 rotation stress", merge(base, {"output": {"stress": True}}), False)]
+                ("b20 rotation stress", merge(base, {"output": {"stress": True}}), False),
+                ("b28 dt 1.5e-3 rotation", merge(base, sweep), False),
+                ("b28 dt 1.5e-3 before", merge(merge(base, sweep), first), True)]
     if args.no_baseline:
         variants = [v for v in variants if not v[2]]
     rows = []
@@ -239,10 +244,11 @@ def main(argv=None):
                   for name in ("b20 rotation", "b20 no rotation")]
         pairs.append(("first kernels, old scene", "b20 rotation before every-step",
                       "b20 rotation"))
-    print(f"\n{'change':24s} {'scene':17s} {'before ns':>9s} {'after ns':>9s} {'after/before':>12s}")
+        pairs.append(("against first kernels", "b28 dt 1.5e-3 before", "b28 dt 1.5e-3 rotation"))
+    print(f"\n{'change':24s} {'scene':22s} {'before ns':>9s} {'after ns':>9s} {'after/before':>12s}")
     for change, before, after in pairs:
         b, a = by[before][3], by[after][3]
-        print(f"{change:24s} {after:17s} {b:9.1f} {a:9.1f} {a / b:12.3f}")
+        print(f"{change:24s} {after:22s} {b:9.1f} {a:9.1f} {a / b:12.3f}")
     simd_check({True: cases[0].engine, False: cases[1].engine})
     if not args.no_baseline:
         print(f"\none run-loop call, no step: {costs[0] * 1e6:.1f} us with the structures, "
