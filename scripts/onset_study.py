@@ -89,8 +89,6 @@ def spec_for(data: dict, variant: dict, betas: list[float], seeds: list[int]) ->
 
 
 def run_round(sweeps, out: Path, scheduler, workers, cost: list, stage: str):
-    from reproduce_paper import _steps
-
     from sim.sweep import run_sweeps
 
     if not sweeps:
@@ -102,7 +100,7 @@ def run_round(sweeps, out: Path, scheduler, workers, cost: list, stage: str):
            "computed": sum(getattr(o.run, "role", "run") != "pile" for o in done),
            "piles": sum(getattr(o.run, "role", "run") == "pile" for o in done),
            "core_s": float(sum(o.wall_s for o in done if o.wall_s == o.wall_s)),
-           "steps": int(sum(_steps(o.run) for o in done)),
+           "steps": int(sum(o.run.steps_computed() for o in done)),
            "failed": [f"{o.run.label}: {(o.reason or '?').splitlines()[-1]}"
                       for o in rep.failed],
            "date": time.strftime("%Y-%m-%d %H:%M")}

@@ -101,15 +101,6 @@ def load(names, settings, out: Path, mode: str, extra_set=None, seeds=None):
             for s in settings for g in names}
 
 
-def _steps(run) -> int:
-    """Integration steps a run computes: a pile settles only; a run started from a pile
-    does not settle again."""
-    p = run.scene["protocol"]
-    if getattr(run, "role", "run") == "pile":
-        return int(p["settle_steps"])
-    return int(p["steps"]) + (0 if getattr(run, "pile", None) else int(p["settle_steps"]))
-
-
 def run_all(sweeps: dict, out: Path, scheduler: str | None, workers: int | None,
             setting: str = "") -> list[dict]:
     """Run the sweeps in one pass on one cluster (the workers go from one sweep's runs to
@@ -139,7 +130,7 @@ def run_all(sweeps: dict, out: Path, scheduler: str | None, workers: int | None,
             "failed": [f"{o.run.label}: {o.reason.splitlines()[-1] if o.reason else '?'}"
                        for o in mine if o.status not in DONE],
             "core_s": float(sum(o.wall_s for o in done if o.wall_s == o.wall_s)),
-            "steps": int(sum(_steps(o.run) for o in done)),
+            "steps": int(sum(o.run.steps_computed() for o in done)),
             "date": started,
         })
     log_cost(out, rows)

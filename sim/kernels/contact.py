@@ -7,8 +7,9 @@ for each variant (with or without the transverse force): its parameter namedtupl
 ``VARIANTS`` entry with ``rotates`` (does it apply torques), ``n_out`` (rows of force terms
 a pair leaves in the block buffer), ``block`` (the law over a block of pairs), ``add_i``,
 ``add_j`` (add a pair's terms to its grains), ``load_i``, ``sum_i``, ``store_i`` (``add_i``
-in three steps, to hold a grain's sums in registers over several pairs), ``scalar`` (None, or a plain loop over pairs
-that adds to the grains directly, for a law too cheap to gain from the block pass),
+in three steps, to hold a grain's sums in registers over several pairs), ``scalar`` (None,
+or a plain loop over pairs that adds to the grains directly, for a law too cheap to gain
+from the block pass),
 ``energy`` (a pair's elastic energy and the power its forces dissipate); and, for the
 whole law, ``N_CONSTANTS`` and ``pair_constants`` (what the pair-list build stores per
 pair), ``parameters`` (from the scene's [contact] section) and ``repulsion``,

@@ -245,9 +245,7 @@ def _execute(client, primary: dict[str, RunSpec], followers: dict[str, list[RunS
     # last runs to finish are short ones and the workers idle little at the end.
     def order(item):
         run, pile = item
-        p = run.scene.get("protocol", {})
-        return run.role != PILE, -(int(p.get("steps", 0))
-                                   + (0 if pile else int(p.get("settle_steps", 0))))
+        return run.role != PILE, -run.steps_computed(from_pile=pile is not None)
 
     ready: list[tuple[RunSpec, str | None]] = []
     for run in primary.values():

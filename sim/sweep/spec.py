@@ -84,6 +84,17 @@ class RunSpec:
     role: str = RUN           # "run", or "pile": a settled pile shared by runs
     pile: str | None = None   # path of the pile this run starts from (settle once)
 
+    def steps_computed(self, from_pile: bool | None = None) -> int:
+        """Integration steps this run computes: a pile settles only; a run started from a
+        settled pile (``from_pile``; by default, whether it names one) does not settle
+        again."""
+        p = self.scene["protocol"]
+        if self.role == PILE:
+            return int(p["settle_steps"])
+        if from_pile is None:
+            from_pile = bool(self.pile)
+        return int(p["steps"]) + (0 if from_pile else int(p["settle_steps"]))
+
     def to_json(self) -> dict:
         out = {"sweep": self.sweep, "label": self.label, "seed": self.seed,
                "params": self.params, "key": self.key, "path": self.path}

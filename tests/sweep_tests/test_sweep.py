@@ -312,6 +312,16 @@ def test_the_longest_runs_are_handed_out_first(tmp_path, monkeypatch):
     assert [label.split("_")[0] for label in fake.order] == ["n800", "n400", "n200"]
 
 
+def test_steps_computed_count_a_settle_once_only(tmp_path):
+    spec = tiny_spec(seeds=1, grid={"beta": [22.0, 24.0]}, settle_once=True)
+    sw = load_sweep(spec, tmp_path)
+    (pile,), run = sw.piles, sw.runs[0]  # one pile, tilted to both slopes
+    p = run.scene["protocol"]
+    assert pile.steps_computed() == pile.scene["protocol"]["settle_steps"]
+    assert run.pile and run.steps_computed() == p["steps"]  # starts from the settled pile
+    assert run.steps_computed(from_pile=False) == p["steps"] + p["settle_steps"]
+
+
 def test_cli_bad_spec_exit_2(tmp_path):
     path = write_toml(tmp_path / "bad.toml", tiny_spec(grid={"beta": [99.0]}))
     res = subprocess.run([sys.executable, "-m", "sim.sweep_cli", str(path), "--out",
