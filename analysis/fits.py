@@ -345,7 +345,7 @@ def _sqrt_fit_1d(x, h, use):
     alpha = float(sx @ hh) / sxx
     r = hh - alpha * sx
     se_iid = float(np.sqrt((r @ r) / (n - 1) / sxx))
-    tau = windows.integrated_time(r)
+    tau = windows.integrated_time(r, scale=float(np.abs(hh).max()))
     ss_tot = float(((hh - hh.mean()) ** 2).sum())
     r2 = 1.0 - float(r @ r) / ss_tot if ss_tot > 0 else np.nan
     out[:] = (alpha, se_iid * np.sqrt(tau), se_iid, n, tau, n / tau, r2,
@@ -514,6 +514,7 @@ def _power_fit_1d(x, h, use, method):
     a = np.exp(ln_a)
     a_se, b_se = a * np.sqrt(cov[1, 1]), np.sqrt(cov[0, 0])
     resid = np.log(h[pos]) - np.polyval(coef, np.log(x[pos]))
+    scale = float(np.abs(np.log(h[pos])).max())
     if method == "curve_fit" and x.size >= 3:
         from scipy.optimize import curve_fit
 
@@ -525,7 +526,8 @@ def _power_fit_1d(x, h, use, method):
         a, b = popt
         a_se, b_se = np.sqrt(np.diag(pcov))
         resid = h - a * x ** b
-    tau = windows.integrated_time(resid)
+        scale = float(np.abs(h).max())
+    tau = windows.integrated_time(resid, scale=scale)
     out[:4] = a, b, a_se * np.sqrt(tau), b_se * np.sqrt(tau)
     out[5], out[6] = tau, b_se
     return out

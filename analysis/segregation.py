@@ -371,7 +371,7 @@ def _rise_1d(h: np.ndarray, t: np.ndarray) -> np.ndarray:
     used = sum(r.size for r in resid)
     dof = max(1, used - 2 * len(resid)) if used > 2 * len(resid) else max(1, used - 1)
     s = float(np.sqrt(sum(float(r @ r) for r in resid) / dof))
-    tau = max(windows.integrated_time(r) for r in resid)
+    tau = max(windows.integrated_time(r, scale=float(np.abs(h).max())) for r in resid)
     rise = float(np.mean(h[tail]) - h[0])
     se = float(np.hypot(s, s * np.sqrt(tau / k)))
     rose = rise >= windows.MIN_RISE and rise > windows.Z_RISE * se

@@ -204,13 +204,19 @@ def spinup_end(ds: xr.Dataset) -> xr.DataArray:
 # --- correlated series ------------------------------------------------------------------------
 
 
-def integrated_time(r: np.ndarray) -> float:
+# Residuals whose rms is below this fraction of the data's size are rounding, not noise
+ROUNDING = 1e-12
+
+
+def integrated_time(r: np.ndarray, scale: float = 0.0) -> float:
     """Integrated autocorrelation time of a series, in records (at least 1).
 
     ``tau = 1 + 2 sum_k rho_k`` over the lags while Geyer's pair sums
     ``rho_{2m} + rho_{2m+1}`` stay positive (the initial positive sequence estimator;
     Geyer, Statist. Sci. 7, 473 (1992)). `r` should be free of trends (residuals). NaNs are
-    dropped; fewer than 4 values give 1.
+    dropped; fewer than 4 values give 1. Residuals of a fit to data of size `scale` whose
+    rms is below ``ROUNDING * scale`` give 1 too: the fit is exact, and the correlation of
+    its rounding errors (which depends on the library's arithmetic) says nothing.
     """
     from scipy.signal import correlate
 
@@ -221,7 +227,7 @@ def integrated_time(r: np.ndarray) -> float:
         return 1.0
     r = r - r.mean()
     c0 = float(r @ r)
-    if c0 <= 0:
+    if c0 <= 0 or np.sqrt(c0 / n) <= ROUNDING * abs(scale):
         return 1.0
     rho = correlate(r, r, mode="full", method="auto")[n - 1:] / c0
     total = -1.0  # rho_0 is counted twice by the pair sums below (pair m = 0 is rho_0 + rho_1)

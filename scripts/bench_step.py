@@ -65,7 +65,7 @@ def _repeat_first_forces(rotating, x, y, vx, vy, omega, i, j, n, shift, rc2, sig
 
 def simd_check(engines: dict[bool, Engine]) -> bool:
     """Print and return whether the force loop's block passes compiled to packed AVX
-    arithmetic (vsqrtpd / vdivpd on ymm registers), for the types of the engines (by
+    arithmetic (vsqrtpd / vdivpd on ymm or zmm registers), for the types of the engines (by
     rotating)."""
     print(f"\nforce loop, block passes (Numba {numba.__version__}, noalias flag "
           f"{'on' if _jit.NOALIAS else 'off: scalar fallback'}, CPU {host_cpu_name()}):")

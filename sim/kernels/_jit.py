@@ -102,9 +102,10 @@ exact_inline = functools.partial(numba.njit, inline="always", error_model="numpy
 
 
 def packed_ops(dispatcher, *args) -> dict[str, int]:
-    """Packed double-precision square roots, divisions and FMAs on 256-bit (ymm) registers
-    in the machine code of a kernel compiled for ``args`` (and called with them: pass
-    arguments it may write): the evidence that a loop was vectorised (scripts/bench_step.py
+    """Packed double-precision square roots, divisions and FMAs on 256- or 512-bit registers
+    (ymm or zmm: AVX2 or AVX-512, whichever LLVM picks for the host CPU) in the machine code
+    of a kernel compiled for ``args`` (and called with them: pass arguments it may write):
+    the evidence that a loop was vectorised (scripts/bench_step.py
     prints it, tests/sim_tests/test_simd.py asserts it). The kernel is compiled afresh, with
     its own options: a kernel loaded from the cache, or only inlined into its callers, has
     no assembly text to show."""
@@ -112,5 +113,5 @@ def packed_ops(dispatcher, *args) -> dict[str, int]:
     fresh = numba.njit(**options)(dispatcher.py_func)
     fresh(*args)
     asm = "".join(fresh.inspect_asm().values())
-    return {op: len(re.findall(rf"\b{op}\w*\s+[^\n]*%ymm", asm))
+    return {op: len(re.findall(rf"\b{op}\w*\s+[^\n]*%[yz]mm", asm))
             for op in ("vsqrtpd", "vdivpd", "vfmadd")}

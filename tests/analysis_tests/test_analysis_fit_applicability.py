@@ -144,6 +144,16 @@ def test_integrated_time_of_an_ar1_series():
         assert np.mean(taus) == pytest.approx((1 + phi) / (1 - phi), rel=0.15)
 
 
+def test_rounding_residuals_of_an_exact_fit_count_as_independent():
+    """The residuals of an exact fit are rounding errors, whose correlation depends on the
+    library's arithmetic: tau = 1 for them, while the same pattern as real noise counts."""
+    slow = np.repeat(np.random.default_rng(4).normal(size=10), 4)  # tau ~ 4 by construction
+    scale = 30.0
+    assert windows.integrated_time(1e-15 * slow, scale=scale) == 1.0
+    assert windows.integrated_time(1e-3 * slow, scale=scale) > 2.0
+    assert windows.integrated_time(1e-15 * slow) > 2.0  # no scale given: taken as noise
+
+
 def _ar1_runs(n_runs: int, phi: float, sigma: float, seed: int = 0) -> xr.Dataset:
     """Many sqrt-law rises with AR(1) noise, in memory, as one scene."""
     run = beta_run(20.0, 0)

@@ -141,7 +141,7 @@ def test_kicks_without_a_profile_sample_are_vectorised(kick):
 
     eng = _engine(True)
     asm = _fresh_asm(getattr(integrate, kick), eng._law(), eng._grains(), 0, 64, eng._params())
-    assert len(re.findall(r"\bv(add|mul)pd\s+[^\n]*%ymm", asm)) >= 4
+    assert len(re.findall(r"\bv(add|mul)pd\s+[^\n]*%[yz]mm", asm)) >= 4
 
 
 def _fresh_asm(fn, *args) -> str:
@@ -167,7 +167,7 @@ def test_the_plain_drift_is_vectorised(loop):
 
     eng = _engine(True)
     asm = _fresh_asm(getattr(integrate, loop), eng._grains(), 0, 64, eng._params())
-    assert len(re.findall(r"\bv(add|mul)pd\s+[^\n]*%ymm", asm)) >= 2
+    assert len(re.findall(r"\bv(add|mul)pd\s+[^\n]*%[yz]mm", asm)) >= 2
 
 
 def _drift_both_ways(eng: Engine):
