@@ -164,6 +164,34 @@ def test_overflow_grows_the_buffer_and_resumes_the_same_trajectory(threads):
     assert _contacts(eng) <= _engine_pairs(eng)
 
 
+@pytest.mark.parametrize("room", [0, 1, 37])
+def test_a_search_region_too_small_counts_every_pair_and_writes_only_its_slots(room):
+    """Every candidate is written to the next slot of the region (the search has no branch
+    on the distance): a region with fewer slots than pairs gets the full count (the caller
+    grows the arrays and searches again), the first pairs of the full list in all its
+    slots but the last (scratch once the region is full), and nothing written outside it,
+    even with no slot at all."""
+    from sim.kernels.neighbors import search_columns, sort_into_cells
+
+    eng = Engine(scene_from_dict(small_scene_data(neighbor={"sort_interval": 0})))
+    eng.advance(300)
+    law, g, pairs, cells, p = eng._law(), eng._grains(), eng._pairs(), eng._cells(), eng._params()
+    n = build_pairs(law, g, pairs, cells, p, eng._split().col_pair)
+    full = [a[:n].copy() for a in (pairs.i, pairs.j, pairs.shift, pairs.rc2)]
+    grid = sort_into_cells(g, cells, p)
+    out0 = 5
+    for a in (pairs.i, pairs.j):
+        a[:] = 7777
+    col_pair = np.zeros(grid[0] + 1, np.int64)
+    found = search_columns(law, 0, grid[0], out0, room, g, pairs, cells, p, grid, col_pair)
+    assert found == n > room
+    for a, ref in zip((pairs.i, pairs.j, pairs.shift, pairs.rc2), full):
+        kept = max(room - 1, 0)
+        np.testing.assert_array_equal(a[out0:out0 + kept], ref[:kept])
+    for a in (pairs.i, pairs.j):
+        assert (a[:out0] == 7777).all() and (a[out0 + room:] == 7777).all()
+
+
 @pytest.mark.parametrize("small_radius", [1.2, 0.6, 0.3])  # one class; two classes
 def test_build_pairs_on_random_points_with_many_sizes(small_radius):
     rng = np.random.default_rng(5)
