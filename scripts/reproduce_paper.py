@@ -122,7 +122,7 @@ def run_all(sweeps: dict, out: Path, scheduler: str | None, workers: int | None,
         rows.append({
             "sweep": sw.name, "group": group, "setting": setting_,
             "pass": f"{setting or setting_}, {started}", "wall_s": rep.wall_s,
-            "workers": n_workers,
+            "workers": n_workers, "cpu": machine_cpu(), "cores": os.cpu_count(),
             "computed": sum(getattr(o.run, "role", "run") != "pile" for o in done),
             "piles": sum(getattr(o.run, "role", "run") == "pile" for o in done),
             "linked": sum(o.status == "linked" for o in mine),
@@ -135,6 +135,14 @@ def run_all(sweeps: dict, out: Path, scheduler: str | None, workers: int | None,
         })
     log_cost(out, rows)
     return rows
+
+
+def machine_cpu() -> str:
+    """The CPU the kernels were compiled for (LLVM's name for it): a step's cost is a
+    property of the machine as much as of the code."""
+    from sim.provenance import machine
+
+    return machine()["cpu"]
 
 
 #: Every pass that ran sweeps into a run folder, its cost rows in the order they ran: what
@@ -350,6 +358,9 @@ def cost_table(cost: list[dict], analysis_s: float, total_s: float,
                  f"{sum(r['skipped'] for r in cost)} | {steps:.3g} | {core:.0f} | {us:.1f} | "
                  f"**{wall:.0f}** |")
     eff = core / (workers * wall) if workers and wall else float("nan")
+    machines = sorted({f"{r['cores']} cores, CPU {r['cpu']}" for r in cost if r.get("cpu")})
+    where = (f" of a machine of {' / '.join(machines)}" if machines else
+             " (the machine was not logged by this version of the script)")
     passes = [k for k in walls if not k.startswith("row ")]
     how = (f"The sweeps of a setting run in one pass (a worker goes from one sweep's runs "
            f"to the next's): {', '.join(f'{k}: {walls[k]:.0f} s' for k in passes)}. "
@@ -362,7 +373,8 @@ def cost_table(cost: list[dict], analysis_s: float, total_s: float,
     return lines + [
         "", how +
             f"Sweeps: {wall:.0f} s wall ({wall / 60:.1f} min) on {workers} worker"
-            f"{'s' if workers != 1 else ''} (single-threaded processes, one a core), "
+            f"{'s' if workers != 1 else ''}{where} (single-threaded processes, one a "
+            f"core), "
             f"{core:.0f} core-seconds of runs "
             f"(workers busy {eff:.0%} of the wall time); {total}. "
             f"Steps: settling and measured integration steps computed (a run started from a "

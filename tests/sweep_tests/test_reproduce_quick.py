@@ -79,6 +79,9 @@ def test_reproduce_paper_quick_writes_both_settings_and_the_report(tmp_path):
     cost = {r["sweep"]: r for r in doc["cost"]}
     assert cost["rotation"]["linked"] == 2 and cost["polydisperse"]["linked"] == 2
     assert all(r["steps"] > 0 and r["core_s"] > 0 for r in doc["cost"])
+    # and the machine they were measured on, which the cost belongs to
+    cpu = doc["cost"][0]["cpu"]
+    assert cpu and f"cores, CPU {cpu}" in text
     # a second call reuses every run, and measures the shifted slopes only for the groups
     # with a claim not reproduced at the paper's parameters
     rp = _script()
