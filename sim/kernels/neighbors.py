@@ -62,6 +62,18 @@ def _store_pair(law, i, j, g, period, n, pairs):
 
 
 @inline
+def _candidate(i, j, xi, yi, ri, x, y, radius, period, out_i, out_j, slot):
+    """Write candidate pair (i, j) to ``slot`` and return whether it is within reach
+    (ri = R_i + skin): the caller's count grows by the answer, with no branch."""
+    out_i[slot] = i
+    out_j[slot] = j
+    dx = min_image(xi - x[j], period)
+    dy = yi - y[j]
+    cut = ri + radius[j]
+    return dx * dx + dy * dy < cut * cut
+
+
+@inline
 def cell_width(period, skin, small_radius):
     """Cell width for grains of radius <= small_radius (also called from Python: the engine
     sizes its buffers with it)."""
@@ -221,24 +233,15 @@ def search_columns(law, col0, col1, out0, out_cap, g, pairs, cells, p, grid, col
                                     continue
                                 if i_base and j >= n_mobile:
                                     continue
-                                dx = min_image(xi - x[j], period)
-                                dy = yi - y[j]
-                                cut = ri + radius[j]
-                                slot = min(n_pairs, last)
-                                out_i[slot] = i
-                                out_j[slot] = j
-                                n_pairs += dx * dx + dy * dy < cut * cut
+                                n_pairs += _candidate(i, j, xi, yi, ri, x, y, radius, period,
+                                                      out_i, out_j, min(n_pairs, last))
                     continue
                 q += 1  # small grain: the later small grains of its cell, then the others
                 for b in range(q, n_c):
                     j = cand[b]
-                    dx = min_image(xi - x[j], period)
-                    dy = yi - y[j]
-                    cut = ri + radius[j]
-                    slot = min(n_pairs, last)
-                    out_i[slot] = i
-                    out_j[slot] = j
-                    n_pairs += (dx * dx + dy * dy < cut * cut) & ((not i_base) | (j < n_mobile))
+                    near = _candidate(i, j, xi, yi, ri, x, y, radius, period, out_i, out_j,
+                                      min(n_pairs, last))
+                    n_pairs += near & ((not i_base) | (j < n_mobile))
     for k in range(out0, min(n_pairs, cap)):
         _store_pair(law, pairs.i[k], pairs.j[k], g, period, k, pairs)
     return n_pairs - out0
