@@ -101,17 +101,25 @@ exact_inline = functools.partial(numba.njit, inline="always", error_model="numpy
                                  fastmath=False)
 
 
-def packed_ops(dispatcher, *args) -> dict[str, int]:
-    """Packed double-precision square roots, divisions and FMAs on 256- or 512-bit registers
-    (ymm or zmm: AVX2 or AVX-512, whichever LLVM picks for the host CPU) in the machine code
-    of a kernel compiled for ``args`` (and called with them: pass arguments it may write):
-    the evidence that a loop was vectorised (scripts/bench_step.py
-    prints it, tests/sim_tests/test_simd.py asserts it). The kernel is compiled afresh, with
-    its own options: a kernel loaded from the cache, or only inlined into its callers, has
-    no assembly text to show."""
+# An operand on a 256- or 512-bit vector register (ymm or zmm: AVX2 or AVX-512, whichever
+# LLVM picks for the host CPU), in AT&T assembly: what makes an instruction packed
+VECTOR_REGISTER = r"%[yz]mm"
+
+
+def fresh_asm(dispatcher, *args) -> str:
+    """The machine code of a kernel compiled afresh with its own options for ``args`` (and
+    called with them: pass arguments it may write): a kernel loaded from the cache, or only
+    inlined into its callers, has no assembly text to show."""
     options = {k: v for k, v in dispatcher.targetoptions.items() if k not in ("cache", "nopython")}
     fresh = numba.njit(**options)(dispatcher.py_func)
     fresh(*args)
-    asm = "".join(fresh.inspect_asm().values())
-    return {op: len(re.findall(rf"\b{op}\w*\s+[^\n]*%[yz]mm", asm))
+    return "".join(fresh.inspect_asm().values())
+
+
+def packed_ops(dispatcher, *args) -> dict[str, int]:
+    """Packed double-precision square roots, divisions and FMAs (on a `VECTOR_REGISTER`) in
+    the machine code of a kernel for ``args`` (`fresh_asm`): the evidence that a loop was
+    vectorised (scripts/bench_step.py prints it, tests/sim_tests/test_simd.py asserts it)."""
+    asm = fresh_asm(dispatcher, *args)
+    return {op: len(re.findall(rf"\b{op}\w*\s+[^\n]*{VECTOR_REGISTER}", asm))
             for op in ("vsqrtpd", "vdivpd", "vfmadd")}

@@ -140,17 +140,8 @@ def test_kicks_without_a_profile_sample_are_vectorised(kick):
     from sim.kernels import integrate
 
     eng = _engine(True)
-    asm = _fresh_asm(getattr(integrate, kick), eng._law(), eng._grains(), 0, 64, eng._params())
-    assert len(re.findall(r"\bv(add|mul)pd\s+[^\n]*%[yz]mm", asm)) >= 4
-
-
-def _fresh_asm(fn, *args) -> str:
-    """The machine code of kernel `fn` compiled afresh with its own options for `args`
-    (a kernel loaded from the cache has no assembly to show)."""
-    options = {k: v for k, v in fn.targetoptions.items() if k not in ("cache", "nopython")}
-    fresh = njit(**options)(fn.py_func)
-    fresh(*args)
-    return "".join(fresh.inspect_asm().values())
+    asm = _jit.fresh_asm(getattr(integrate, kick), eng._law(), eng._grains(), 0, 64, eng._params())
+    assert len(re.findall(r"\bv(add|mul)pd\s+[^\n]*" + _jit.VECTOR_REGISTER, asm)) >= 4
 
 
 def test_profile_stride_is_at_most_the_record_interval():
@@ -166,8 +157,8 @@ def test_the_plain_drift_is_vectorised(loop):
     from sim.kernels import integrate
 
     eng = _engine(True)
-    asm = _fresh_asm(getattr(integrate, loop), eng._grains(), 0, 64, eng._params())
-    assert len(re.findall(r"\bv(add|mul)pd\s+[^\n]*%[yz]mm", asm)) >= 2
+    asm = _jit.fresh_asm(getattr(integrate, loop), eng._grains(), 0, 64, eng._params())
+    assert len(re.findall(r"\bv(add|mul)pd\s+[^\n]*" + _jit.VECTOR_REGISTER, asm)) >= 2
 
 
 def _drift_both_ways(eng: Engine):
