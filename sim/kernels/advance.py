@@ -29,6 +29,7 @@ buffers are grown: the first step then starts at phase 3 with a rebuild.
 from numba.extending import overload
 
 from sim.kernels._jit import kernel
+from sim.kernels.borrowed import borrowed
 from sim.kernels.forces import pair_forces, zero_forces
 from sim.kernels.integrate import kick_drift, store_bands
 from sim.kernels.neighbors import build_pairs, store_reference
@@ -97,6 +98,9 @@ def _kicks(law, g, p, w, split, finish, start_next, accumulate, do_drift):
 def contact_forces(law, g, pairs, split, deep2):
     """Zero f and add every contact force (the first step, tests, benchmarks); returns the
     index of a pair closer than sqrt(deep2) r_c, or -1."""
+    g = borrowed(g)
+    pairs = borrowed(pairs)
+    split = borrowed(split)
     zero_forces(law, g, 0)
     return forces(law, g, pairs, split, deep2)
 
@@ -146,6 +150,13 @@ def stopped(w, pairs, status, step, n_pairs):
 def advance(law, g, pairs, cells, split, p, w, step0, n_steps, resume):
     if n_steps <= 0:
         return OK, 0
+    # uncounted views: every helper below takes these structures (`sim.kernels.borrowed`;
+    # one statement each, so that Numba's alias analysis sees what each view views)
+    g = borrowed(g)
+    pairs = borrowed(pairs)
+    cells = borrowed(cells)
+    split = borrowed(split)
+    w = borrowed(w)
     limit2 = 0.25 * p.skin * p.skin
     n_pairs = pairs.count[0]
     w.diag[DIAG_GRAIN] = -1

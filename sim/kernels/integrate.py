@@ -62,17 +62,8 @@ def kick_range(law, g, a0, a1, p, finish, start_next, accumulate, sums):
     velocity the next force evaluation damps with, vd (with ``p.predict`` the estimate
     v(t + dt) = v(t + dt/2) + dt/2 a(t); without, vd is v itself: the engine passes the
     velocity arrays as vd), and f zeroed for that evaluation (the base disks' entries are
-    zeroed by the caller). Grains a0 <= i < a1, one grain block: its profile sums.
-
-    The steps between profile samples (all but one in ``output.profile_stride``) take a
-    loop of their own with no branch, which LLVM vectorises (`both_kicks`); the same
-    arithmetic, so the same bits."""
-    if finish and start_next and not accumulate:
-        if p.predict:
-            both_kicks_predicted(law, g, a0, a1, p)
-        else:
-            both_kicks(law, g, a0, a1, p)
-        return
+    zeroed by the caller). Grains a0 <= i < a1, one grain block: its profile sums. (The
+    steps between profile samples take `both_kicks` instead: `kick_drift_part`.)"""
     rotates = contact.rotates(law)
     half_dt = 0.5 * p.dt
     gx, gy, predict = p.gx, p.gy, p.predict
@@ -344,9 +335,20 @@ def kick_drift_part(law, g, p, w, part, n_parts, finish, start_next, accumulate,
     n_blocks = w.layer_sums.shape[0]
     b0, b1 = part * n_blocks // n_parts, (part + 1) * n_blocks // n_parts
     a0, a1 = b0 * GRAIN_BLOCK, min(b1 * GRAIN_BLOCK, g.n_mobile)
-    for b in range(b0, b1):
-        kick_range(law, g, b * GRAIN_BLOCK, min((b + 1) * GRAIN_BLOCK, a1), p, finish,
-                   start_next, accumulate, w.layer_sums[b])
+    if finish and start_next and not accumulate:
+        # The steps between profile samples (all but one in ``output.profile_stride``): no
+        # sums, so no blocks, and one loop with no branch, which LLVM vectorises; the same
+        # arithmetic as kick_range, so the same bits. (Measured on the base scene: the kicks
+        # of a step 2.2 -> 1.6 us without the two calls a block, each of which passes the
+        # structures' every array field.)
+        if p.predict:
+            both_kicks_predicted(law, g, a0, a1, p)
+        else:
+            both_kicks(law, g, a0, a1, p)
+    else:
+        for b in range(b0, b1):
+            kick_range(law, g, b * GRAIN_BLOCK, min((b + 1) * GRAIN_BLOCK, a1), p, finish,
+                       start_next, accumulate, w.layer_sums[b])
     status, bad = OK, -1
     if do_drift:
         bands = w.band_parts[part]
