@@ -15,6 +15,9 @@ decrement return at once for it. A structure is rebuilt field by field from view
 arrays; other fields are passed through. The views are only valid while the arrays they
 view are alive, so they are made at a kernel's entry (`sim.kernels.advance`), from the
 arguments Python passed, which stay alive for the whole call, and never returned or stored.
+The threaded passes receive views as arguments: a ``parallel=True`` kernel cannot call
+`borrowed` itself (the function Numba generates for a prange body does not know the
+structures' classes by name).
 """
 
 from numba import types
