@@ -5,8 +5,10 @@ of each pair through the pair indices and writes the pair's force terms into row
 block buffer, with no branch (pairs out of contact get zero terms); with the noalias
 attribute (`sim.kernels._jit.simd`) LLVM vectorises it, 4 pairs a vector on AVX2, 8 on
 AVX-512 (packed vsqrtpd / vdivpd: `scripts/bench_step.py` checks the assembly). A scalar
-loop then adds the terms to the grains. The law arithmetic and the order of the additions
-are those of a plain scalar loop over the pairs, so the forces are bit-identical to it. The
+loop then adds the terms to the grains (holding a grain's sums over its run of pairs on a
+short list, pair by pair on a long one: `RUN_SUMS_MAX_PAIRS`). The law arithmetic and the
+order of the additions are those of a plain scalar loop over the pairs, so the forces are
+bit-identical to it. The
 buffer (a few KB) stays in the L1 cache, at any chute size. A law whose arithmetic is too
 short to pay for the buffer's stores and loads (the frictionless one) has a scalar loop
 instead, taken by every block that holds no pair shared by two threads, with the same bits.
@@ -61,6 +63,16 @@ def add_block(law, g, pairs, b0, m, buf):
 
 
 @helper
+def add_block_pairwise(law, g, pairs, b0, m, buf):
+    """`add_block` pair by pair through memory (the same additions in the same order, so
+    the same bits), for lists too long to take the run-holding branch well (`pair_forces`)."""
+    for t in range(m):
+        k = b0 + np.uint64(t)
+        contact.add_i(law, g, buf, t, BLOCK, pairs.i[k])
+        contact.add_j(law, g, buf, t, BLOCK, pairs.j[k])
+
+
+@helper
 def add_block_flagged(law, g, pairs, flags, b0, m, buf, defer, slot):
     """`add_block` for a block holding flagged pairs: a flagged pair's terms go to the next
     slot of defer instead, for its flagged grain(s). Returns the next free slot."""
@@ -85,6 +97,16 @@ def add_block_flagged(law, g, pairs, flags, b0, m, buf, defer, slot):
     return slot
 
 
+# The longest share of the list (pairs a thread) whose scatter holds grain i's sums over its
+# runs (`add_block`); a longer one adds pair by pair (`add_block_pairwise`). Whether a pair
+# starts a new run is a branch that the CPU predicts well only when it has seen the same
+# list before: the list is the same every step between rebuilds, and a short one's pattern
+# is learnt. Measured on the Zen 5 (frictional block loop with its scatter, developed
+# chutes, ns a pair, runs / pairwise): 26,300 pairs 5.04 / 5.16, 32,900 pairs 5.61 / 5.21,
+# 66,000 pairs 7.08 / 5.34, 3.3 million 9.03 / 7.07; 6,600 pairs (the base case) 4.69 / 5.09.
+RUN_SUMS_MAX_PAIRS = 30000
+
+
 @helper
 def pair_forces(law, g, pairs, split, part, k0, k1, deep2, buf, slot):
     """Add the forces of pairs k0 <= k < k1, which are part ``part`` of the list (deferring
@@ -93,6 +115,7 @@ def pair_forces(law, g, pairs, split, part, k0, k1, deep2, buf, slot):
     `sim.kernels.parallel.classify`: all blocks on one thread) takes the plain loop, or the
     law's scalar loop where it has one."""
     deep = -1
+    runs = k1 - k0 <= RUN_SUMS_MAX_PAIRS
     first = k0 // BLOCK + part
     for b0 in range(k0, k1, BLOCK):
         m = min(BLOCK, k1 - b0)
@@ -104,8 +127,10 @@ def pair_forces(law, g, pairs, split, part, k0, k1, deep2, buf, slot):
         deep = max(deep, contact.block(law, g, pairs, ub0, m, deep2, buf))
         if flagged:
             slot = add_block_flagged(law, g, pairs, split.flags, ub0, m, buf, split.defer, slot)
-        else:
+        elif runs:
             add_block(law, g, pairs, ub0, m, buf)
+        else:
+            add_block_pairwise(law, g, pairs, ub0, m, buf)
     return deep
 
 

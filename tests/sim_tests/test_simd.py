@@ -16,7 +16,7 @@ from sim_scenes import small_scene_data
 from sim.config import scene_from_dict
 from sim.engine import Engine
 from sim.kernels import _jit, contact, contact_lj
-from sim.kernels.forces import add_block, pair_forces
+from sim.kernels.forces import RUN_SUMS_MAX_PAIRS, add_block, pair_forces
 from sim.kernels.layout import BLOCK
 
 BLOCKS = {True: contact_lj.frictional_block, False: contact_lj.frictionless_block}
@@ -84,6 +84,26 @@ def test_forces_of_the_block_loop_are_those_of_a_pair_by_pair_loop():
             a[:] = 0.0
         for k0 in range(0, n, step):
             pair_forces(law, g, pairs, split, 0, k0, min(k0 + step, n), 0.0, split.bufs[0], 0)
+        forces.append(np.concatenate([g.fx.copy(), g.fy.copy(), g.torque.copy()]))
+    np.testing.assert_array_equal(forces[0], forces[1])
+
+
+def test_a_list_too_long_for_run_sums_is_added_pair_by_pair_with_the_same_bits():
+    """A share of the list longer than RUN_SUMS_MAX_PAIRS takes the pairwise scatter in
+    `pair_forces`; its forces equal those of the run-holding scatter over the same blocks."""
+    eng = Engine(scene_from_dict(small_scene_data(
+        grains={"n_small": 22000, "n_large": 220, "fill_fraction": 0.5},
+        chute={"length": 600.0, "height": 70.0})))
+    eng.advance(1500)  # half a second: ~43,000 pairs
+    law, g, pairs, split = eng._law(), eng._grains(), eng._pairs(), eng._split()
+    n = int(pairs.count[0])
+    assert n > RUN_SUMS_MAX_PAIRS
+    forces = []
+    for run in (lambda: pair_forces(law, g, pairs, split, 0, 0, n, 0.0, split.bufs[0], 0),
+                lambda: _forces_via_blocks(law, g, pairs, n, split.bufs[0])):
+        for a in (g.fx, g.fy, g.torque):
+            a[:] = 0.0
+        run()
         forces.append(np.concatenate([g.fx.copy(), g.fy.copy(), g.torque.copy()]))
     np.testing.assert_array_equal(forces[0], forces[1])
 
