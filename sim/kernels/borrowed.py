@@ -3,9 +3,9 @@
 Numba counts references to every array a compiled function receives: each call of a helper
 that takes ``Grains`` (20 arrays) or ``Pairs`` increments each array's count on entry and
 decrements it on exit, an atomic instruction each (``lock inc``), whatever the helper does.
-The run loop calls such helpers a few dozen times a step (per grain block, per pair block),
-and in a threaded pass both cores update the same counts, so the counters' cache lines move
-between them. Measured on the base scene (2,020 grains, one thread): the kick pass 3.9 us a
+The run loop calls such helpers several times a step (the passes, per grain block where a
+profile is sampled, and each thread of a threaded pass, where both cores update the same
+counts, so that the counters' cache lines move between them). Measured on the base scene (2,020 grains, one thread): the kick pass 3.9 us a
 step through the counted structures, 2.4 us through borrowed ones, of which 0.9 us is the
 loop itself.
 

@@ -8,10 +8,10 @@ AVX-512 (packed vsqrtpd / vdivpd: `scripts/bench_step.py` checks the assembly). 
 loop then adds the terms to the grains (holding a grain's sums over its run of pairs on a
 short list, pair by pair on a long one: `RUN_SUMS_MAX_PAIRS`). The law arithmetic and the
 order of the additions are those of a plain scalar loop over the pairs, so the forces are
-bit-identical to it. The
-buffer (a few KB) stays in the L1 cache, at any chute size. A law whose arithmetic is too
-short to pay for the buffer's stores and loads (the frictionless one) has a scalar loop
-instead, taken by every block that holds no pair shared by two threads, with the same bits.
+bit-identical to it. The buffer (a few KB) stays in the L1 cache, at any chute size. A law
+whose arithmetic is too short to pay for the buffer's stores and loads (the frictionless
+one) has a scalar loop instead, taken by every block that holds no pair shared by two
+threads, with the same bits.
 
 What a pair needs besides the positions and velocities is computed once per neighbour build
 (`sim.kernels.neighbors.build_pairs`): the periodic shift of its x separation, (R_i + R_j)**2,
