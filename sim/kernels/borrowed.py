@@ -5,9 +5,9 @@ that takes ``Grains`` (20 arrays) or ``Pairs`` increments each array's count on 
 decrements it on exit, an atomic instruction each (``lock inc``), whatever the helper does.
 The run loop calls such helpers several times a step (the passes, per grain block where a
 profile is sampled, and each thread of a threaded pass, where both cores update the same
-counts, so that the counters' cache lines move between them). Measured on the base scene (2,020 grains, one thread): the kick pass 3.9 us a
-step through the counted structures, 2.4 us through borrowed ones, of which 0.9 us is the
-loop itself.
+counts, so that the counters' cache lines move between them). Measured on the base scene
+(2,020 grains, one thread): the kick pass 3.9 us a step through the counted structures,
+2.4 us through borrowed ones, of which 0.9 us is the loop itself.
 
 `borrowed` gives a view of an array with a null memory-info pointer, which is how Numba
 marks an array it does not own (as ``numba.carray`` does): the runtime's increment and
