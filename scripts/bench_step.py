@@ -33,9 +33,9 @@ from llvmlite.binding import get_host_cpu_name as host_cpu_name
 
 from sim.config import merge, scene_from_dict
 from sim.engine import Engine
-from sim.kernels import _jit, contact_lj
+from sim.kernels import _jit
 from sim.kernels.advance import contact_forces
-from sim.kernels.layout import BLOCK
+from sim.kernels.forces import PIECE_SLOTS, row_forces
 from sim.kernels.neighbors import build_pairs
 from sim.simulation import Simulation
 
@@ -46,9 +46,9 @@ from baseline_kernels import neighbors as old_neighbors  # noqa: E402
 
 
 @numba.njit
-def _repeat_forces(law, g, pairs, split, reps):
+def _repeat_forces(law, g, rows, split, reps):
     for _ in range(reps):
-        contact_forces(law, g, pairs, split, 0.0)
+        contact_forces(law, g, rows, split, 0.0)
 
 
 @numba.njit
@@ -64,24 +64,23 @@ def _repeat_first_forces(rotating, x, y, vx, vy, omega, i, j, n, shift, rc2, sig
 
 
 def simd_check(engines: dict[bool, Engine]) -> bool:
-    """Print and return whether the force loop's block passes compiled to packed AVX
-    arithmetic (vsqrtpd / vdivpd on ymm or zmm registers), for the types of the engines (by
+    """Print and return whether the force loop's row pass compiled to packed AVX arithmetic
+    (vsqrtpd / vdivpd on ymm or zmm registers), for the types of the engines (by
     rotating)."""
-    print(f"\nforce loop, block passes (Numba {numba.__version__}, noalias flag "
+    print(f"\nforce loop, row pass (Numba {numba.__version__}, noalias flag "
           f"{'on' if _jit.NOALIAS else 'off: scalar fallback'}, CPU {host_cpu_name()}):")
     ok = True
-    for name, block, needs in (("frictional", contact_lj.frictional_block, ("vsqrtpd", "vdivpd")),
-                               ("frictionless", contact_lj.frictionless_block, ("vdivpd",))):
+    for name, needs in (("frictional", ("vsqrtpd", "vdivpd")), ("frictionless", ("vdivpd",))):
         e = engines[name == "frictional"]
-        buf = np.zeros(contact_lj.FRICTIONAL.n_out * BLOCK)
-        ops = _jit.packed_ops(block, e._law(), e._grains(), e._pairs(), np.uint64(0), BLOCK, 0.0,
-                              buf)
+        rows, split = e._rows(), e._split()
+        width = e._n_terms * PIECE_SLOTS
+        ops = _jit.packed_ops(row_forces, e._law(), e._grains(), rows, 0, rows.start.size - 1,
+                              0.0, split.bufs[0, :width].copy(), split.bufs[0, width:].copy(),
+                              split.chunk_flags, split.mask, split.defer, split.defer_grain, 0)
         vector = all(ops[op] > 0 for op in needs)
         ok &= vector
         print(f"  {name:13s} " + ", ".join(f"{op} {ops[op]}" for op in ops)
               + f"  -> {'vectorised' if vector else 'SCALAR'}")
-    print("  (the frictionless law runs its scalar loop on blocks no two threads share: its "
-          "few flops a pair do not pay for the block buffer)")
     return ok
 
 
@@ -129,7 +128,7 @@ class Case:
         """The whole force loop, ``reps`` times in one compiled call."""
         e, s, c = self.engine, self.engine.state, self.scene.contact
         if not self.baseline:
-            _repeat_forces(e._law(), e._grains(), e._pairs(), e._split(), reps)
+            _repeat_forces(e._law(), e._grains(), e._rows(), e._split(), reps)
             return
         i, j, shift, rc2, frac, sig2 = e._pair_arrays
         _repeat_first_forces(e.rotating, s.x, s.y, s.vx, s.vy, s.omega if e.rotating else s.vx,
@@ -147,7 +146,8 @@ class Case:
     def build(self):
         e, s = self.engine, self.engine.state
         if not self.baseline:
-            build_pairs(e._law(), e._grains(), e._pairs(), e._cells(), e._params(), e._col_pair)
+            build_pairs(e._law(), e._grains(), e._pairs(), e._rows(), e._cells(), e._params(),
+                        e._col_pair)
             return
         i, j, shift, rc2, frac, sig2 = e._pair_arrays
         old_neighbors.build_pairs(s.x, s.y, s.image_x, s.radius, s.n_mobile,

@@ -20,7 +20,9 @@ from sim.kernels import status as st
 from sim.kernels.advance import advance, contact_forces
 from sim.kernels.integrate import (LAYER_AREA, LAYER_COUNT, LAYER_LARGE, LAYER_OMEGA, LAYER_VX,
                                    N_LAYER_SUMS, n_grain_blocks, store_bands)
-from sim.kernels.layout import BLOCK, Cells, Grains, Pairs, Params, Serial, Split, Work
+from sim.kernels import rows as rows_layout
+from sim.kernels.forces import buffer_size
+from sim.kernels.layout import ROW_LANES, Cells, Grains, Pairs, Params, Rows, Serial, Split, Work
 from sim.kernels.neighbors import build_pairs, cell_width
 from sim.kernels.observe import max_overlap, surface_height
 from sim.kernels.parallel import build_pairs_parallel
@@ -91,8 +93,14 @@ class Engine:
         self._cell_start = np.zeros(rows * n_cols + 1, np.int64)
         self._cell_fill = np.zeros(rows * n_cols + 1, np.int64)
         self.law_name = getattr(scene.contact, "law", "lj")
-        self._n_out = contact.variant(self._law()).n_out
-        self._defer_pair = np.zeros(0, INDEX)
+        variant = contact.variant(self._law())
+        self._n_terms, self._n_sums = variant.n_terms, variant.n_sums
+        self._defer_grain = np.zeros(0, INDEX)
+        n_chunks = rows_layout.n_chunks(self.state.n_mobile)
+        self._row_start = np.zeros(n_chunks + 1, np.int64)
+        self._row_grain = np.zeros(n_chunks * ROW_LANES, INDEX)
+        self._row_load, self._row_place, self._row_fill = (np.zeros(n, np.int64) for _ in range(3))
+        self._chunk_flags = np.zeros(n_chunks, np.uint8)  # chunks touching shared grains (threads)
         self._grow_pairs(4 * n)
         self._n_pairs = np.zeros(1, np.int64)
         self._x_ref = np.zeros(self.state.n_mobile)
@@ -160,8 +168,9 @@ class Engine:
         self._slab_pair = np.zeros(t + 1, np.int64)
         self._col_pair = np.zeros(n_cols + 1, np.int64)
         self._defer_base = np.zeros(t + 1, np.int64)
+        self._split_part = np.zeros(t + 1, np.int64)
         self._grain_mask = np.zeros(self.state.n if self.parallel else 0, np.uint64)
-        self._bufs = np.zeros((t, self._n_out * BLOCK))
+        self._bufs = np.zeros((t, buffer_size(self._n_terms, self._n_sums)))
         self._deep_out = np.zeros(t, np.int64)
         if self.parallel:
             self._grow_defer(self.state.n)
@@ -205,20 +214,21 @@ class Engine:
 
     # --- stepping -----------------------------------------------------------------------
     def _rebuild(self) -> None:
-        law, g, pairs, cells, split, p = (self._law(), self._grains(), self._pairs(),
-                                          self._cells(), self._split(), self._params())
+        law, g, pairs, rows, cells, split, p = (self._law(), self._grains(), self._pairs(),
+                                                self._rows(), self._cells(), self._split(),
+                                                self._params())
         while True:
             # the threaded passes need the list in slabs, which their build records
-            n = (build_pairs_parallel(law, g, pairs, cells, split, p) if self.parallel
-                 else build_pairs(law, g, pairs, cells, p, split.col_pair))
+            n = (build_pairs_parallel(law, g, pairs, rows, cells, split, p) if self.parallel
+                 else build_pairs(law, g, pairs, rows, cells, p, split.col_pair))
             defer = int(self._defer_base[-1])
-            if n <= self._pair_i.size and defer <= self._defer_pair.size:
+            if n <= self._pair_i.size and defer <= self._defer_grain.size:
                 break
             if n > self._pair_i.size:
                 self._grow_pairs(n)
-            if defer > self._defer_pair.size:
+            if defer > self._defer_grain.size:
                 self._grow_defer(defer)
-            pairs, split = self._pairs(), self._split()
+            pairs, rows, split = self._pairs(), self._rows(), self._split()
         self._n_pairs[0] = n
         s = self.state
         m = s.n_mobile
@@ -277,13 +287,17 @@ class Engine:
         # the contact law's own (one row each)
         self._pair_shift, self._pair_rc2, self._pair_frac = (np.zeros(cap) for _ in range(3))
         self._pair_law = np.zeros((contact.n_constants(self.law_name), cap))
-        self._pair_flags = np.zeros(cap, np.uint8)  # slabs' shared grains (threads)
-        self._block_flags = np.zeros(cap // BLOCK + MAX_THREADS + 2, np.uint8)
+        # the same pairs as rows of grains, for the force loop (sim.kernels.rows)
+        slots = rows_layout.capacity(cap, self.state.n_mobile)
+        self._row_j, self._row_pair = np.zeros(slots, INDEX), np.zeros(slots, INDEX)
+        self._row_shift, self._row_rc2, self._row_frac = (np.zeros(slots) for _ in range(3))
+        self._row_law = np.zeros((contact.n_constants(self.law_name), slots))
+        self._row_flip = np.zeros(cap, np.bool_)
 
     def _grow_defer(self, needed: int) -> None:
         cap = int(needed * 1.5) + 64
-        self._defer_pair = np.zeros(cap, INDEX)
-        self._defer = np.zeros(self._n_out * cap)
+        self._defer_grain = np.zeros(cap, INDEX)
+        self._defer = np.zeros(self._n_sums * cap)
 
     # --- the kernels' structures (sim.kernels.layout), built from the arrays above -------
     def _law(self):
@@ -301,14 +315,20 @@ class Engine:
         return Pairs(self._pair_i, self._pair_j, self._pair_shift, self._pair_rc2,
                      self._pair_frac, self._pair_law, self._n_pairs)
 
+    def _rows(self) -> Rows:
+        return Rows(self._row_start, self._row_grain, self._row_j, self._row_shift, self._row_rc2,
+                    self._row_frac, self._row_law, self._row_pair, self._row_flip, self._row_load,
+                    self._row_place, self._row_fill)
+
     def _cells(self) -> Cells:
         return Cells(self._cell_of, self._cell_start, self._cell_fill, self._cell_items)
 
     def _split(self) -> Split | Serial:
         return (Split if self.parallel else Serial)(
                      self._slab_col.size - 1, self._slab_col, self._slab_pair, self._col_pair,
-                     self._pair_flags, self._block_flags, self._defer if self.parallel else _EMPTY,
-                     self._defer_base, self._defer_pair, self._grain_mask, self._bufs,
+                     self._split_part, self._grain_mask, self._chunk_flags,
+                     self._defer if self.parallel else _EMPTY, self._defer_base,
+                     self._defer_grain, self._bufs,
                      self._deep_out)
 
     def _params(self) -> Params:
@@ -333,7 +353,7 @@ class Engine:
                 *self._pair_law)
 
     def _evaluate_forces(self) -> int:
-        return contact_forces(self._law(), self._grains(), self._pairs(), self._split(),
+        return contact_forces(self._law(), self._grains(), self._rows(), self._split(),
                               self._deep2)
 
     def advance(self, n_steps: int) -> None:
@@ -366,7 +386,7 @@ class Engine:
             if status == st.PAIR_OVERFLOW:
                 if self._diag[st.DIAG_PAIRS_NEEDED] > self._pair_i.size:
                     self._grow_pairs(int(self._diag[st.DIAG_PAIRS_NEEDED]))
-                if self._diag[st.DIAG_DEFER_NEEDED] > self._defer_pair.size:
+                if self._diag[st.DIAG_DEFER_NEEDED] > self._defer_grain.size:
                     self._grow_defer(int(self._diag[st.DIAG_DEFER_NEEDED]))
                 resume = True  # the interrupted step continues from its rebuild
                 continue
@@ -376,9 +396,9 @@ class Engine:
         self._diag[st.DIAG_REBUILDS] = 0
         if self.parallel:
             numba.set_num_threads(min(self.n_threads, numba.config.NUMBA_NUM_THREADS))
-        status, done = advance(self._law(), self._grains(), self._pairs(), self._cells(),
-                               self._split(), self._params(), self._work(), self.step,
-                               int(n_steps), bool(resume))
+        status, done = advance(self._law(), self._grains(), self._pairs(), self._rows(),
+                               self._cells(), self._split(), self._params(), self._work(),
+                               self.step, int(n_steps), bool(resume))
         self.rebuilds += int(self._diag[st.DIAG_REBUILDS])
         return status, done
 

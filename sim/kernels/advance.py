@@ -26,11 +26,13 @@ PAIR_OVERFLOW the step is left after phase 2; call again with ``resume = True`` 
 buffers are grown: the first step then starts at phase 3 with a rebuild.
 """
 
+import numpy as np
 from numba.extending import overload
 
 from sim.kernels._jit import kernel
 from sim.kernels.borrowed import borrowed
-from sim.kernels.forces import pair_forces, zero_forces
+from sim.kernels import contact
+from sim.kernels.forces import PIECE_SLOTS, row_forces, zero_forces
 from sim.kernels.integrate import kick_drift, store_bands
 from sim.kernels.neighbors import build_pairs, store_reference
 from sim.kernels.layout import Split
@@ -44,12 +46,12 @@ from sim.kernels.status import (DEEP_OVERLAP, DIAG_DEFER_NEEDED, DIAG_GRAIN, DIA
 # The serial or the threaded passes, chosen by the type of the split (`sim.kernels.layout`:
 # ``Serial`` or ``Split``) when the skeleton is compiled: a serial run compiles none of the
 # threaded passes.
-def rebuild(law, g, pairs, cells, split, p):
+def rebuild(law, g, pairs, rows, cells, split, p):
     """A new pair list (the threaded build also flags the slabs' shared grains); returns
     the number of pairs, which may exceed the arrays (overflow)."""
 
 
-def forces(law, g, pairs, split, deep2):
+def forces(law, g, rows, split, deep2):
     """Add the contact forces (f zeroed by the kick); returns the last deep pair or -1."""
 
 
@@ -62,22 +64,25 @@ def _threaded(split):
 
 
 @overload(rebuild)
-def _rebuild(law, g, pairs, cells, split, p):
+def _rebuild(law, g, pairs, rows, cells, split, p):
     if _threaded(split):
-        return lambda law, g, pairs, cells, split, p: build_pairs_parallel(law, g, pairs, cells,
-                                                                             split, p)
-    return lambda law, g, pairs, cells, split, p: build_pairs(law, g, pairs, cells, p,
-                                                              split.col_pair)
+        return lambda law, g, pairs, rows, cells, split, p: build_pairs_parallel(
+            law, g, pairs, rows, cells, split, p)
+    return lambda law, g, pairs, rows, cells, split, p: build_pairs(law, g, pairs, rows, cells,
+                                                                    p, split.col_pair)
 
 
 @overload(forces)
-def _forces(law, g, pairs, split, deep2):
+def _forces(law, g, rows, split, deep2):
     if _threaded(split):
-        return lambda law, g, pairs, split, deep2: forces_parallel(law, g, pairs, split, deep2)
-    def serial(law, g, pairs, split, deep2):
-        first = split.threads - 1  # 0, at run time (a literal would specialise pair_forces)
-        return pair_forces(law, g, pairs, split, first, first, pairs.count[0], deep2,
-                           split.bufs[0], first)
+        return lambda law, g, rows, split, deep2: forces_parallel(law, g, rows, split, deep2)
+
+    def serial(law, g, rows, split, deep2):
+        width = contact.n_terms(law) * PIECE_SLOTS
+        deep = row_forces(law, g, rows, 0, rows.start.size - 1, deep2, split.bufs[0, :width],
+                          split.bufs[0, width:], split.chunk_flags, split.mask, split.defer,
+                          split.defer_grain, 0)[0]
+        return np.int64(rows.pair[deep]) if deep >= 0 else -1
     return serial
 
 
@@ -95,14 +100,14 @@ def _kicks(law, g, p, w, split, finish, start_next, accumulate, do_drift):
 
 
 @kernel
-def contact_forces(law, g, pairs, split, deep2):
+def contact_forces(law, g, rows, split, deep2):
     """Zero f and add every contact force (the first step, tests, benchmarks); returns the
     index of a pair closer than sqrt(deep2) r_c, or -1."""
     g = borrowed(g)
-    pairs = borrowed(pairs)
+    rows = borrowed(rows)
     split = borrowed(split)
     zero_forces(law, g, 0)
-    return forces(law, g, pairs, split, deep2)
+    return forces(law, g, rows, split, deep2)
 
 
 @kernel
@@ -123,7 +128,7 @@ def finish_rebuild(n_pairs, g, pairs, split, p, w, step):
     True; the caller grows the buffers and resumes) or take the new reference positions."""
     w.diag[DIAG_REBUILDS] += 1
     needed = split.defer_base[split.threads]
-    if n_pairs > pairs.i.size or needed > split.defer_pair.size:
+    if n_pairs > pairs.i.size or needed > split.defer_grain.size:
         w.diag[DIAG_STATUS] = PAIR_OVERFLOW
         w.diag[DIAG_PAIRS_NEEDED] = n_pairs
         w.diag[DIAG_DEFER_NEEDED] = needed
@@ -147,13 +152,14 @@ def stopped(w, pairs, status, step, n_pairs):
 
 
 @kernel
-def advance(law, g, pairs, cells, split, p, w, step0, n_steps, resume):
+def advance(law, g, pairs, rows, cells, split, p, w, step0, n_steps, resume):
     if n_steps <= 0:
         return OK, 0
     # uncounted views: every helper below takes these structures (`sim.kernels.borrowed`;
     # one statement each, so that Numba's alias analysis sees what each view views)
     g = borrowed(g)
     pairs = borrowed(pairs)
+    rows = borrowed(rows)
     cells = borrowed(cells)
     split = borrowed(split)
     w = borrowed(w)
@@ -168,16 +174,16 @@ def advance(law, g, pairs, cells, split, p, w, step0, n_steps, resume):
             return stopped(w, pairs, st, step0, n_pairs), 0
     for s in range(n_steps):
         if resume and s == 0 or w.disp_range[0] ** 2 + w.disp_range[1] ** 2 > limit2:
-            n_pairs = rebuild(law, g, pairs, cells, split, p)
+            n_pairs = rebuild(law, g, pairs, rows, cells, split, p)
             if finish_rebuild(n_pairs, g, pairs, split, p, w, step0 + s):
                 return PAIR_OVERFLOW, s
             pairs.count[0] = n_pairs
         zero_forces(law, g, g.n_mobile)  # the base disks' (the kick zeroed the others)
-        deep = forces(law, g, pairs, split, p.deep2)
+        deep = forces(law, g, rows, split, p.deep2)
         if deep >= 0:
             return deep_overlap(w, pairs, deep, step0 + s, n_pairs), s
         if p.stress_stride > 0 and (step0 + s + 1) % p.stress_stride == 0:
-            sample_stress(law, g, pairs, p, split.bufs[0], w.stress_sums, w.base_force,
+            sample_stress(law, g, rows, p, split.bufs[0], w.stress_sums, w.base_force,
                           w.dissipation)
             w.n_stress_steps[0] += 1
         accumulate = p.n_layers > 0 and (step0 + s + 1) % p.profile_stride == 0

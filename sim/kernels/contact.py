@@ -32,28 +32,22 @@ def law_module(law_type):
     return _VARIANTS[law_type.instance_class]
 
 
-def block(law, g, pairs, b0, m, deep2, buf):
-    """The law over pairs b0 <= k < b0 + m, terms into buf; the last deep pair or -1."""
+def row_terms(law, g, rows, s0, q0, q1, r0, deep2, buf, stride, acc):
+    """The law over pairs q0 <= q < q1 of the rows of one chunk (slots from s0, lanes from
+    r0): their terms into buf (rows `stride` apart), the lanes' sums and last deep slot
+    into acc."""
 
 
-def add_i(law, g, src, t, stride, i):
-    """Add pair column t of src (rows `stride` apart) to its first grain, i."""
+def j_terms(law, src, t, stride):
+    """What slot column t of src (rows `stride` apart) adds to the partner grain, a tuple."""
 
 
-def add_j(law, g, src, t, stride, j):
-    """... and to its second grain, j."""
+def lane_sums(law, acc, lane):
+    """What a lane's row adds to its grain, a tuple."""
 
 
-def load_i(law, g, i):
-    """Grain i's force (and torque) sums, as a tuple for `sum_i`."""
-
-
-def sum_i(law, acc, src, t, stride):
-    """acc plus pair column t of src: what `add_i` adds, kept in registers."""
-
-
-def store_i(law, g, i, acc):
-    """Write sums from `load_i` / `sum_i` back to grain i."""
+def add(law, g, a, terms):
+    """Add a tuple of terms (`j_terms`, `lane_sums`) to grain a."""
 
 
 def rotates(law):
@@ -66,60 +60,41 @@ def energy(law, dx, dy, r2, dvx, dvy, w_i, w_j, sig2, frac):
     spins (0 for a law without rotation), sigma_ij**2, R_i / (R_i + R_j)."""
 
 
-def has_scalar(law):
-    """Whether the variant has a scalar pair loop (``scalar``) that beats its block pass
-    (compile-time constant)."""
-
-
-def scalar(law, g, pairs, b0, m, deep2):
-    """The law over pairs b0 <= k < b0 + m, added to the grains at once; the last deep pair
-    or -1. Same bits as `block` followed by `add_i`, `add_j`."""
-
-
 def pair_constants(law, r_i, r_j):
     """The law's per-pair constants for radii r_i, r_j (a tuple of N_CONSTANTS floats)."""
 
 
-def n_out(law):
-    """Rows of force terms per pair in the block buffer (compile-time constant)."""
+def n_terms(law):
+    """Rows of terms a slot leaves in the force buffer (compile-time constant)."""
 
 
-# Not inlined by Numba: the block pass must stay a function of its own, whose arguments
-# carry the noalias attribute (LLVM inlines it afterwards, keeping that knowledge).
-@overload(block)
-def _block(law, g, pairs, b0, m, deep2, buf):
-    fn = law_module(law)[1].block
-    return lambda law, g, pairs, b0, m, deep2, buf: fn(law, g, pairs, b0, m, deep2, buf)
+def n_sums(law):
+    """Sums a grain receives: force (x, y) and, where the law rotates, torque."""
 
 
-@overload(add_i, inline="always")
-def _add_i(law, g, src, t, stride, i):
-    fn = law_module(law)[1].add_i
-    return lambda law, g, src, t, stride, i: fn(g, src, t, stride, i)
+@overload(row_terms, inline="always")
+def _row_terms(law, g, rows, s0, q0, q1, r0, deep2, buf, stride, acc):
+    fn = law_module(law)[1].row_terms
+    return lambda law, g, rows, s0, q0, q1, r0, deep2, buf, stride, acc: fn(
+        law, g, rows, s0, q0, q1, r0, deep2, buf, stride, acc)
 
 
-@overload(add_j, inline="always")
-def _add_j(law, g, src, t, stride, j):
-    fn = law_module(law)[1].add_j
-    return lambda law, g, src, t, stride, j: fn(g, src, t, stride, j)
+@overload(j_terms, inline="always")
+def _j_terms(law, src, t, stride):
+    fn = law_module(law)[1].j_terms
+    return lambda law, src, t, stride: fn(src, t, stride)
 
 
-@overload(load_i, inline="always")
-def _load_i(law, g, i):
-    fn = law_module(law)[1].load_i
-    return lambda law, g, i: fn(g, i)
+@overload(lane_sums, inline="always")
+def _lane_sums(law, acc, lane):
+    fn = law_module(law)[1].lane_sums
+    return lambda law, acc, lane: fn(acc, lane)
 
 
-@overload(sum_i, inline="always")
-def _sum_i(law, acc, src, t, stride):
-    fn = law_module(law)[1].sum_i
-    return lambda law, acc, src, t, stride: fn(acc, src, t, stride)
-
-
-@overload(store_i, inline="always")
-def _store_i(law, g, i, acc):
-    fn = law_module(law)[1].store_i
-    return lambda law, g, i, acc: fn(g, i, acc)
+@overload(add, inline="always")
+def _add(law, g, a, terms):
+    fn = law_module(law)[1].add
+    return lambda law, g, a, terms: fn(g, a, terms)
 
 
 @overload(rotates, inline="always")
@@ -135,23 +110,15 @@ def _energy(law, dx, dy, r2, dvx, dvy, w_i, w_j, sig2, frac):
         law, dx, dy, r2, dvx, dvy, w_i, w_j, sig2, frac)
 
 
-@overload(has_scalar, inline="always")
-def _has_scalar(law):
-    value = law_module(law)[1].scalar is not None
+@overload(n_terms, inline="always")
+def _n_terms(law):
+    value = law_module(law)[1].n_terms
     return lambda law: value
 
 
-@overload(scalar, inline="always")
-def _scalar(law, g, pairs, b0, m, deep2):
-    fn = law_module(law)[1].scalar
-    if fn is None:  # typed but never taken (has_scalar is False)
-        return lambda law, g, pairs, b0, m, deep2: -1
-    return lambda law, g, pairs, b0, m, deep2: fn(law, g, pairs, b0, m, deep2)
-
-
-@overload(n_out, inline="always")
-def _n_out(law):
-    value = law_module(law)[1].n_out
+@overload(n_sums, inline="always")
+def _n_sums(law):
+    value = law_module(law)[1].n_sums
     return lambda law: value
 
 

@@ -31,8 +31,8 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from sim.kernels._jit import inline, simd
-from sim.kernels.layout import BLOCK
+from sim.kernels._jit import inline
+from sim.kernels.layout import ROW_LANES
 
 # (a namedtuple's type name must be its name in the module: Numba's cache pickles it by
 # reference, and a class it cannot find again would be a new type, compiled anew, each run)
@@ -112,149 +112,112 @@ def frictionless_pair(law, dx, dy, r2, dvx, dvy, sig2):
     return repulsion_over_r(inv_r2, sig2) - law.gamma_n * (dvx * dx + dvy * dy) * inv_r2
 
 
-@inline
-def separation(g, pairs, k):
-    """Pair k's grains i, j, the nearest-image separation r_i - r_j and its square."""
-    i = pairs.i[k]
-    j = pairs.j[k]
-    dx = g.x[i] - g.x[j] + pairs.shift[k]
-    dy = g.y[i] - g.y[j]
-    return i, j, dx, dy, dx * dx + dy * dy
-
-
-# Rows of the block buffer (row q holds field q of pairs b0 .. b0 + BLOCK - 1). A pair out of
-# contact (r >= r_c) gets zero force terms, so adding it changes nothing: the loop then has no
-# branch and vectorises (in contact or not is as unpredictable as a coin).
-GX, GY, AI, AJ, FT = range(5)  # force on i; frictional only: lever arms, transverse force
-
-
-@simd
-def frictional_block(law, g, pairs, b0, m, deep2, buf):
-    """Pairs b0 <= k < b0 + m into buf; returns the last pair closer than sqrt(deep2) r_c
-    (or -1). b0 is unsigned: no negative-index test on the pair arrays."""
-    deep = -1
-    sig2 = pairs.c[0]
-    for t in range(m):
-        k = b0 + np.uint64(t)
-        i, j, dx, dy, r2 = separation(g, pairs, k)
-        rc2 = pairs.rc2[k]
-        gx, gy, a_i, a_j, f_t = frictional_pair(law, dx, dy, r2, g.vdx[i] - g.vdx[j],
-                                                g.vdy[i] - g.vdy[j], g.wd[i], g.wd[j],
-                                                sig2[k], pairs.frac[k])
-        on = r2 < rc2
-        buf[GX * BLOCK + t] = gx if on else 0.0
-        buf[GY * BLOCK + t] = gy if on else 0.0
-        buf[AI * BLOCK + t] = a_i
-        buf[AJ * BLOCK + t] = a_j
-        buf[FT * BLOCK + t] = f_t if on else 0.0
-        deep = max(deep, np.int64(k) if r2 < deep2 * rc2 else -1)
-    return deep
-
-
-# A pair's terms on its first grain i go through `load_i` / `sum_i` / `store_i`, so that
-# the scatter can hold grain i's sums in registers over a run of pairs with the same i
-# (`sim.kernels.forces.add_block`); `add_i` is the three in one.
-@inline
-def frictional_load_i(g, i):
-    """Grain i's force and torque sums, to add pair terms to."""
-    return g.fx[i], g.fy[i], g.torque[i]
+# The row pass (`sim.kernels.forces`): rows of the force buffer, one column a slot of the
+# piece of a chunk being computed (`sim.kernels.layout.Rows`): the force on the row's grain
+# (x, y) and, frictional only, the torque on the partner; and rows of the lane sums (ROW_LANES
+# each): the force (and torque) sums of the lanes' grains, then each lane's last deep slot.
+GX, GY, TJ = range(3)
+SX, SY, ST = range(3)
 
 
 @inline
-def frictional_sum_i(acc, src, t, stride):
-    """acc (`frictional_load_i`) plus the terms in column t of src (rows `stride` apart)."""
-    fx, fy, torque = acc
-    return (fx + src[GX * stride + t], fy + src[GY * stride + t],
-            torque - src[AI * stride + t] * src[FT * stride + t])
+def frictional_row_terms(law, g, rows, s0, q0, q1, r0, deep2, buf, stride, acc):
+    """Pairs q0 <= q < q1 of the rows of the chunk whose slots start at s0 and whose lanes
+    start at r0: terms into buf (column (q - q0) ROW_LANES + lane), the lanes' sums into acc.
+    A slot out of contact (r >= r_c, the padding included) gives zero terms: no branch, so
+    that LLVM computes the ROW_LANES lanes as one vector; the lanes' grains are loaded once,
+    their partners through gathers."""
+    deep_row = 3 * ROW_LANES
+    for qq in range(q1 - q0):
+        for lane in range(ROW_LANES):
+            t = np.uint64(qq * ROW_LANES + lane)
+            s = s0 + np.uint64((q0 + qq) * ROW_LANES + lane)
+            i = np.uint64(rows.grain[r0 + np.uint64(lane)])
+            j = rows.j[s]
+            dx = g.x[i] - g.x[j] + rows.shift[s]
+            dy = g.y[i] - g.y[j]
+            r2 = dx * dx + dy * dy
+            rc2 = rows.rc2[s]
+            gx, gy, a_i, a_j, f_t = frictional_pair(law, dx, dy, r2, g.vdx[i] - g.vdx[j],
+                                                    g.vdy[i] - g.vdy[j], g.wd[i], g.wd[j],
+                                                    rows.c[0, s], rows.frac[s])
+            on = r2 < rc2
+            gx = gx if on else 0.0
+            gy = gy if on else 0.0
+            f_t = f_t if on else 0.0
+            buf[GX * stride + t] = gx
+            buf[GY * stride + t] = gy
+            buf[TJ * stride + t] = a_j * f_t
+            acc[SX * ROW_LANES + lane] += gx
+            acc[SY * ROW_LANES + lane] += gy
+            acc[ST * ROW_LANES + lane] -= a_i * f_t
+            last = acc[deep_row + lane]
+            acc[deep_row + lane] = max(last, np.float64(s) if r2 < deep2 * rc2 else last)
 
 
 @inline
-def frictional_store_i(g, i, acc):
-    g.fx[i], g.fy[i], g.torque[i] = acc
+def frictional_j_terms(src, t, stride):
+    """What slot column t of src adds to the partner's force and torque sums."""
+    return -src[GX * stride + t], -src[GY * stride + t], -src[TJ * stride + t]
 
 
 @inline
-def frictional_add_i(g, src, t, stride, i):
-    """Add the terms in column t of src (rows `stride` apart) to grain i."""
-    frictional_store_i(g, i, frictional_sum_i(frictional_load_i(g, i), src, t, stride))
+def frictional_lane_sums(acc, lane):
+    """What the pairs of a lane's row add to its grain."""
+    return (acc[SX * ROW_LANES + lane], acc[SY * ROW_LANES + lane],
+            acc[ST * ROW_LANES + lane])
 
 
 @inline
-def frictional_add_j(g, src, t, stride, j):
-    g.fx[j] -= src[GX * stride + t]
-    g.fy[j] -= src[GY * stride + t]
-    g.torque[j] -= src[AJ * stride + t] * src[FT * stride + t]
-
-
-@simd
-def frictionless_block(law, g, pairs, b0, m, deep2, buf):
-    deep = -1
-    sig2 = pairs.c[0]
-    for t in range(m):
-        k = b0 + np.uint64(t)
-        i, j, dx, dy, r2 = separation(g, pairs, k)
-        rc2 = pairs.rc2[k]
-        f_over_r = frictionless_pair(law, dx, dy, r2, g.vdx[i] - g.vdx[j],
-                                     g.vdy[i] - g.vdy[j], sig2[k])
-        on = r2 < rc2
-        buf[GX * BLOCK + t] = f_over_r * dx if on else 0.0
-        buf[GY * BLOCK + t] = f_over_r * dy if on else 0.0
-        deep = max(deep, np.int64(k) if r2 < deep2 * rc2 else -1)
-    return deep
+def frictional_add(g, a, terms):
+    """Add terms (`frictional_j_terms`, `frictional_lane_sums`) to grain a. (x + (-y) is x - y,
+    bit for bit.)"""
+    g.fx[a] += terms[0]
+    g.fy[a] += terms[1]
+    g.torque[a] += terms[2]
 
 
 @inline
-def frictionless_load_i(g, i):
-    return g.fx[i], g.fy[i]
+def frictionless_row_terms(law, g, rows, s0, q0, q1, r0, deep2, buf, stride, acc):
+    """`frictional_row_terms` without the transverse force."""
+    deep_row = 2 * ROW_LANES
+    for qq in range(q1 - q0):
+        for lane in range(ROW_LANES):
+            t = np.uint64(qq * ROW_LANES + lane)
+            s = s0 + np.uint64((q0 + qq) * ROW_LANES + lane)
+            i = np.uint64(rows.grain[r0 + np.uint64(lane)])
+            j = rows.j[s]
+            dx = g.x[i] - g.x[j] + rows.shift[s]
+            dy = g.y[i] - g.y[j]
+            r2 = dx * dx + dy * dy
+            rc2 = rows.rc2[s]
+            f_over_r = frictionless_pair(law, dx, dy, r2, g.vdx[i] - g.vdx[j],
+                                         g.vdy[i] - g.vdy[j], rows.c[0, s])
+            on = r2 < rc2
+            gx = f_over_r * dx if on else 0.0
+            gy = f_over_r * dy if on else 0.0
+            buf[GX * stride + t] = gx
+            buf[GY * stride + t] = gy
+            acc[SX * ROW_LANES + lane] += gx
+            acc[SY * ROW_LANES + lane] += gy
+            last = acc[deep_row + lane]
+            acc[deep_row + lane] = max(last, np.float64(s) if r2 < deep2 * rc2 else last)
 
 
 @inline
-def frictionless_sum_i(acc, src, t, stride):
-    fx, fy = acc
-    return fx + src[GX * stride + t], fy + src[GY * stride + t]
+def frictionless_j_terms(src, t, stride):
+    return -src[GX * stride + t], -src[GY * stride + t]
 
 
 @inline
-def frictionless_store_i(g, i, acc):
-    g.fx[i], g.fy[i] = acc
+def frictionless_lane_sums(acc, lane):
+    return acc[SX * ROW_LANES + lane], acc[SY * ROW_LANES + lane]
 
 
 @inline
-def frictionless_add_i(g, src, t, stride, i):
-    frictionless_store_i(g, i, frictionless_sum_i(frictionless_load_i(g, i), src, t, stride))
-
-
-@inline
-def frictionless_add_j(g, src, t, stride, j):
-    g.fx[j] -= src[GX * stride + t]
-    g.fy[j] -= src[GY * stride + t]
-
-
-@inline
-def frictionless_scalar(law, g, pairs, b0, m, deep2):
-    """The frictionless law as one scalar loop over pairs b0 <= k < b0 + m, adding to the
-    grains at once and skipping pairs out of contact. Its few flops per pair do not pay for
-    the block buffer's extra stores and loads (measured in scripts/bench_step.py), so blocks
-    without a pair shared by two threads take this loop; same bits as the block pass."""
-    deep = -1
-    sig2 = pairs.c[0]
-    for t in range(m):
-        k = b0 + np.uint64(t)
-        i, j, dx, dy, r2 = separation(g, pairs, k)
-        rc2 = pairs.rc2[k]
-        if r2 < rc2:
-            f = frictionless_pair(law, dx, dy, r2, g.vdx[i] - g.vdx[j],
-                                  g.vdy[i] - g.vdy[j], sig2[k])
-            # each product feeds two sums, so it is rounded once, as in the block buffer
-            gx = f * dx
-            gy = f * dy
-            g.fx[i] += gx
-            g.fy[i] += gy
-            g.fx[j] -= gx
-            g.fy[j] -= gy
-            if r2 < deep2 * rc2:
-                deep = np.int64(k)
-    return deep
+def frictionless_add(g, a, terms):
+    g.fx[a] += terms[0]
+    g.fy[a] += terms[1]
 
 
 # --- energies, for the observers (sim.kernels.stress): not on the force loop's path -------
@@ -293,14 +256,12 @@ def frictionless_energy(law, dx, dy, r2, dvx, dvy, w_i, w_j, sig2, frac):
     return elastic_energy(r2, sig2), law.gamma_n * v_n * v_n, 0.0, 0.0
 
 
-FRICTIONAL = SimpleNamespace(rotates=True, n_out=5, block=frictional_block,
-                             add_i=frictional_add_i, add_j=frictional_add_j,
-                             load_i=frictional_load_i, sum_i=frictional_sum_i,
-                             store_i=frictional_store_i, scalar=None, energy=frictional_energy)
-FRICTIONLESS = SimpleNamespace(rotates=False, n_out=2, block=frictionless_block,
-                               add_i=frictionless_add_i, add_j=frictionless_add_j,
-                               load_i=frictionless_load_i, sum_i=frictionless_sum_i,
-                               store_i=frictionless_store_i, scalar=frictionless_scalar,
+FRICTIONAL = SimpleNamespace(rotates=True, n_terms=3, n_sums=3, row_terms=frictional_row_terms,
+                             j_terms=frictional_j_terms, lane_sums=frictional_lane_sums,
+                             add=frictional_add, energy=frictional_energy)
+FRICTIONLESS = SimpleNamespace(rotates=False, n_terms=2, n_sums=2,
+                               row_terms=frictionless_row_terms, j_terms=frictionless_j_terms,
+                               lane_sums=frictionless_lane_sums, add=frictionless_add,
                                energy=frictionless_energy)
 VARIANTS = {LJFrictional: FRICTIONAL, LJFrictionless: FRICTIONLESS}
 

@@ -29,22 +29,36 @@ Grains = namedtuple("Grains", [
 # listed pairs. All are written by the pair-list build only.
 Pairs = namedtuple("Pairs", ["i", "j", "shift", "rc2", "frac", "c", "count"])
 
+# The pair list laid out again as rows of grains, for the force loop (`sim.kernels.rows`).
+# Each pair sits in the row of one of its two grains (``flip``: of j). The rows are cut into
+# chunks of ROW_LANES consecutive rows (lanes): chunk c owns slots start[c] <= s < start[c + 1],
+# and slot start[c] + q ROW_LANES + lane holds the q-th pair of the row in that lane, so that
+# a vector of ROW_LANES slots has ROW_LANES different grains; a row shorter than its chunk's
+# longest is padded with inert slots (rc2 = 0, partner = the row's own grain). grain: the
+# grain of each lane (chunks x ROW_LANES; lanes past the last grain repeat a grain and hold no
+# pair); j: the partner; shift, rc2, frac, c: the pair's constants seen from the row's grain;
+# pair: the pair's index in the list; load, place, fill: per-grain scratch of the build.
+# Written by the pair-list build only, after the list. (A structure of its own, not a field of
+# ``Pairs``: Numba's threaded loops take structures of arrays, not structures of structures.)
+Rows = namedtuple("Rows", ["start", "grain", "j", "shift", "rc2", "frac", "c", "pair", "flip",
+                           "load", "place", "fill"])
+
 # Cell-list scratch of the build: cell of each grain, counting-sort offsets, grains by cell.
 Cells = namedtuple("Cells", ["of", "start", "fill", "items"])
 
 # The division of work among threads (`sim.kernels.parallel`). The result never depends
-# on it. col: the first cell column of each slab (threads + 1); chunk: the first pair of
-# each slab's share of the list (threads + 1); col_pair: the first pair found in each cell
-# column; flags: per pair, bit 0 / 1 set where grain i / j is touched by two slabs (its
-# forces are added after the threads, in list order); defer: the flagged pairs' force
-# terms, one slot per flagged pair in list order (n_out rows of `defer_cap`); defer_base:
-# the first slot of each slab; defer_pair: the pair of each slot; block_flags: per block of
-# BLOCK pairs of a slab (slab t's block q is entry chunk[t] // BLOCK + t + q), whether it
-# holds a flagged pair; mask: per-grain scratch; bufs: one force block buffer per slab;
-# deep: each slab's deep-overlap answer.
+# on it. col: the first cell column of each slab of the pair search (threads + 1); chunk:
+# the first pair of each slab's share of the list (threads + 1); col_pair: the first pair
+# found in each cell column; part: the first row chunk of each thread's share of the force
+# loop (threads + 1); mask: per grain, set where two threads' shares touch the grain (its
+# forces are added after the threads, in the serial order); chunk_flags: per row chunk,
+# whether it touches such a grain; defer: the terms set aside for them, one slot each in the
+# serial order (n_sums rows of `defer_grain.size`); defer_base: the first slot of each
+# share; defer_grain: the grain of each slot; bufs: one force buffer per thread (`sim.kernels.
+# forces`); deep: each share's deep-overlap answer.
 Split = namedtuple("Split", [
-    "threads", "col", "chunk", "col_pair", "flags", "block_flags", "defer", "defer_base",
-    "defer_pair", "mask", "bufs", "deep"])
+    "threads", "col", "chunk", "col_pair", "part", "mask", "chunk_flags", "defer",
+    "defer_base", "defer_grain", "bufs", "deep"])
 # The same fields on one thread (threads = 1, nothing flagged): a type of its own, so that
 # the run loop compiled for it contains none of the threaded passes.
 Serial = namedtuple("Serial", Split._fields)
@@ -73,6 +87,8 @@ Work = namedtuple("Work", [
 # Grains per block of the kick and drift passes: blocks are what threads share out, and
 # each keeps its own layer sums.
 GRAIN_BLOCK = 512
-# Pairs per block of the force loop: the block buffer (a few rows of BLOCK doubles, 10 KB)
-# stays in the L1 cache between the vectorised law and the scatter.
-BLOCK = 256
+# Rows a chunk of the row layout (`Rows`): one vector of 8 doubles on AVX-512 (two on AVX2).
+ROW_LANES = 8
+# A chunk's slots go through the force buffer ROW_PIECE rows' pairs at a time (a piece:
+# ROW_LANES x ROW_PIECE slots, a few KB a row of terms, in the L1 cache).
+ROW_PIECE = 32

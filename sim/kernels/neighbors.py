@@ -21,6 +21,7 @@ import numpy as np
 from sim.kernels import contact
 from sim.kernels._jit import helper, inline, kernel
 from sim.kernels.pairs import min_image, nearest_image
+from sim.kernels.rows import build_rows
 
 
 @inline
@@ -81,7 +82,7 @@ def cell_width(period, skin, small_radius):
 
 
 @kernel
-def build_pairs(law, g, pairs, cells, p, col_pair):
+def build_pairs(law, g, pairs, rows, cells, p, col_pair):
     """Wrap x into [0, period), rebuild the pair list; returns the number of pairs found.
 
     Two size classes keep the cells small: cells are as wide as the largest listed distance
@@ -103,6 +104,11 @@ def build_pairs(law, g, pairs, cells, p, col_pair):
     n_cols = grid[0]
     n = search_columns(law, 0, n_cols, 0, pairs.i.size, g, pairs, cells, p, grid, col_pair)
     col_pair[n_cols] = n
+    if n > pairs.i.size:
+        return n
+    slots = build_rows(g, pairs, rows, n)
+    if slots > rows.j.size:  # ask for a list whose layout holds them
+        return max(slots, pairs.i.size + 1)
     return n
 
 

@@ -22,11 +22,13 @@ skeleton (`sim.kernels.advance`) with these passes.
 import numpy as np
 from numba import prange
 
+from sim.kernels import contact
 from sim.kernels._jit import helper, parallel_kernel
-from sim.kernels.layout import BLOCK
-from sim.kernels.forces import add_deferred, pair_forces
+from sim.kernels.layout import ROW_LANES
+from sim.kernels.forces import PIECE_SLOTS, add_deferred, row_forces
 from sim.kernels.integrate import combine_parts, kick_drift_part
 from sim.kernels.neighbors import search_columns, sort_into_cells
+from sim.kernels.rows import build_rows
 
 
 @helper
@@ -46,7 +48,7 @@ def balance_slabs(cells, grid, col):
 
 
 @parallel_kernel
-def build_pairs_parallel(law, g, pairs, cells, split, p):
+def build_pairs_parallel(law, g, pairs, rows, cells, split, p):
     """`sim.kernels.neighbors.build_pairs` with the search split into slabs (module
     docstring), then `classify`. Returns the pair count, or (when a region overflowed) a
     capacity that fits: more than pairs.i.size. When the deferred pairs do not fit in
@@ -86,90 +88,73 @@ def build_pairs_parallel(law, g, pairs, cells, split, p):
         chunk[t + 1] = dst + count
     n = chunk[threads]
     col_pair[n_cols] = n
-    classify(pairs, split, grid, n)
+    slots = build_rows(g, pairs, rows, n)
+    if slots > rows.j.size:  # ask for a list whose layout holds them
+        return max(slots, pairs.i.size + 1)
+    classify(g, rows, split)
     return n
 
 
 @helper
-def classify(pairs, split, grid, n_pairs):
-    """Flag the grains that pairs of two slabs touch (bit 0: grain i of the pair, bit 1:
-    grain j) and give each flagged pair a slot, in list order (split.defer_pair; slab t's
-    slots start at split.defer_base[t]).
-
-    A grain in cell column c is touched only by pairs found from columns c - S .. c + S
-    (S: the stencil's reach in columns), so only grains within S columns of a slab boundary
-    C can be touched from both sides, and all their pairs are found from the 4 S columns
-    C - 2 S .. C + 2 S - 1. Those pairs are scanned, each marking its grains with its slab;
-    a grain with two marks is flagged. Grains in the scanned pairs but farther from the
-    boundary have one mark (all their pairs are in one slab): exact, at a cost that does not
-    grow with the chute.
-    """
-    n_cols, big_span = grid[0], grid[2]
+def classify(g, rows, split):
+    """Share the row chunks out (split.part: runs of chunks with equal numbers of slots),
+    mark the grains that two threads' chunks touch (split.mask: 1) and the chunks that
+    touch one (split.chunk_flags), and count the terms set aside for them, in the serial
+    order (split.defer_base: the first slot of each share)."""
     threads = split.threads
-    col, col_pair, flags, mask = split.col, split.col_pair, split.flags, split.mask
-    chunk, block_flags = split.chunk, split.block_flags
-    for k in range(n_pairs):
-        flags[k] = 0
-    for b in range(min(n_pairs // BLOCK + threads + 1, block_flags.size)):
-        block_flags[b] = 0
-    reach = max(big_span, 1)
-    scan = np.zeros(n_cols, np.bool_)
-    slab_of = np.empty(n_cols, np.int64)
+    part, mask, flags = split.part, split.mask, split.chunk_flags
+    chunks = rows.start.size - 1
+    slots = rows.start[chunks]
+    n = g.x.size
+    m = g.n_mobile
+    c = 0
+    part[0] = 0
+    for t in range(1, threads):
+        while c < chunks and rows.start[c] * threads < t * slots:
+            c += 1
+        part[t] = c
+    part[threads] = chunks
+    for a in range(n):
+        mask[a] = 0
     for t in range(threads):
-        for c in range(col[t], col[t + 1]):
-            slab_of[c] = t
-        if threads > 1:
-            for d in range(-2 * reach, 2 * reach):
-                scan[(col[t] + d) % n_cols] = True
-    for c in range(n_cols):  # clear the marks of every grain about to be marked
-        if scan[c]:
-            for k in range(col_pair[c], col_pair[c + 1]):
-                mask[pairs.i[k]] = 0
-                mask[pairs.j[k]] = 0
-    for c in range(n_cols):
-        if scan[c]:
-            bit = np.uint64(1) << np.uint64(slab_of[c])
-            for k in range(col_pair[c], col_pair[c + 1]):
-                mask[pairs.i[k]] |= bit
-                mask[pairs.j[k]] |= bit
-    cap = split.defer_pair.size
+        bit = np.uint64(1) << np.uint64(t)
+        for c in range(part[t], part[t + 1]):
+            for lane in range(c * ROW_LANES, min((c + 1) * ROW_LANES, m)):
+                mask[rows.grain[lane]] |= bit
+            for s in range(rows.start[c], rows.start[c + 1]):
+                mask[rows.j[s]] |= bit
+    for a in range(n):  # touched by two shares or more
+        mask[a] = 1 if mask[a] & (mask[a] - np.uint64(1)) else 0
     slot = 0
-    t_next = 0
-    for c in range(n_cols):  # column order is list order: slots in list order
-        while t_next < threads and col[t_next] <= c:
-            split.defer_base[t_next] = slot
-            t_next += 1
-        if not scan[c]:
-            continue
-        t = slab_of[c]
-        for k in range(col_pair[c], col_pair[c + 1]):
-            mi = mask[pairs.i[k]]
-            mj = mask[pairs.j[k]]
-            f = (1 if mi & (mi - np.uint64(1)) else 0) | (2 if mj & (mj - np.uint64(1)) else 0)
-            if f:
-                flags[k] = f
-                block_flags[chunk[t] // BLOCK + t + (k - chunk[t]) // BLOCK] = 1
-                if slot < cap:
-                    split.defer_pair[slot] = k
-                slot += 1
-    while t_next <= threads:
-        split.defer_base[t_next] = slot
-        t_next += 1
+    for t in range(threads):
+        split.defer_base[t] = slot
+        for c in range(part[t], part[t + 1]):
+            here = 0
+            for s in range(rows.start[c], rows.start[c + 1]):
+                here += mask[rows.j[s]]
+            for lane in range(c * ROW_LANES, min((c + 1) * ROW_LANES, m)):
+                here += mask[rows.grain[lane]]
+            flags[c] = here > 0
+            slot += here
+    split.defer_base[threads] = slot
 
 
 @parallel_kernel
-def forces_parallel(law, g, pairs, split, deep2):
-    """The forces of each slab on its own thread, then the set-aside terms; returns the
-    last pair closer than sqrt(deep2) r_c, or -1."""
-    deep_out, chunk, bufs, defer_base = split.deep, split.chunk, split.bufs, split.defer_base
+def forces_parallel(law, g, rows, split, deep2):
+    """The forces of each thread's chunks on its own thread, then the set-aside terms;
+    returns the pair of the last slot closer than sqrt(deep2) r_c, or -1."""
+    part, bufs, defer_base, deep_out = split.part, split.bufs, split.defer_base, split.deep
+    flags, mask, defer, defer_grain = split.chunk_flags, split.mask, split.defer, split.defer_grain
+    width = contact.n_terms(law) * PIECE_SLOTS
     for t in prange(split.threads):
-        deep_out[t] = pair_forces(law, g, pairs, split, t, chunk[t], chunk[t + 1], deep2,
-                                  bufs[t], defer_base[t])
-    add_deferred(law, g, pairs, split)
+        deep_out[t] = row_forces(law, g, rows, part[t], part[t + 1], deep2, bufs[t, :width],
+                                 bufs[t, width:], flags, mask, defer, defer_grain,
+                                 defer_base[t])[0]
+    add_deferred(law, g, split)
     deep = -1
     for t in range(split.threads):
         deep = max(deep, deep_out[t])
-    return deep
+    return np.int64(rows.pair[deep]) if deep >= 0 else -1
 
 
 @parallel_kernel

@@ -33,7 +33,8 @@ import numpy as np
 
 from sim.kernels import contact
 from sim.kernels._jit import helper, inline
-from sim.kernels.layout import BLOCK
+from sim.kernels.forces import PIECE_SLOTS
+from sim.kernels.layout import ROW_LANES, ROW_PIECE
 
 # Columns of the (n_layers, N_STRESS_SUMS) sums.
 K_M, K_MVX, K_MVY, K_MVXVX, K_MVYVY, K_MVXVY = range(6)
@@ -71,7 +72,7 @@ def contact_energy(law, vdx, vdy, wd, i, j, dx, dy, sig2, frac):
 
 
 @helper
-def sample_stress(law, g, pairs, p, buf, sums, base_force, dissipation):
+def sample_stress(law, g, rows, p, buf, sums, base_force, dissipation):
     """Add one sample of the layer sums, of the base force and of the power dissipated by
     the contacts (dissipation: normal damping, viscous and Coulomb-limited transverse
     sliding; `sim.kernels.contact.energy`) (module doc). buf: a block buffer (its contents
@@ -82,7 +83,6 @@ def sample_stress(law, g, pairs, p, buf, sums, base_force, dissipation):
     # arrays bound once, before the loops (a field read inside a loop costs a reference
     # count update each time)
     x, y, vx, vy, fx, fy, inv_mass = g.x, g.y, g.vx, g.vy, g.fx, g.fy, g.inv_mass
-    pi, pj, shift, frac, sig2 = pairs.i, pairs.j, pairs.shift, pairs.frac, pairs.c[0]
     vdx, vdy, wd = g.vdx, g.vdy, g.wd
     for i in range(g.n_mobile):
         yi = y[i]
@@ -104,27 +104,34 @@ def sample_stress(law, g, pairs, p, buf, sums, base_force, dissipation):
     for b in range(g.n_mobile, x.size):
         base_force[0] += fx[b]
         base_force[1] += fy[b]
-    n = pairs.count[0]
+    r_j, r_shift, r_frac, r_sig2, grain = rows.j, rows.shift, rows.frac, rows.c[0], rows.grain
+    width = contact.n_terms(law) * PIECE_SLOTS
+    terms = buf[:width]
+    acc = buf[width:]
     p_n = p_v = p_c = 0.0
-    for b0 in range(0, n, BLOCK):
-        m = min(BLOCK, n - b0)
-        contact.block(law, g, pairs, np.uint64(b0), m, 0.0, buf)
-        for t in range(m):
-            f_x = buf[t]
-            f_y = buf[BLOCK + t]
-            if f_x == 0.0 and f_y == 0.0:  # out of contact
-                continue
-            k = np.uint64(b0 + t)
-            i = pi[k]
-            j = pj[k]
-            dx = x[i] - x[j] + shift[k]
-            dy = y[i] - y[j]
-            add_branch(sums, y[i], y[j], dx, dy, f_x, f_y, inv_h, n_layers)
-            _, e_n, e_v, e_c = contact_energy(law, vdx, vdy, wd, i, j, dx, dy, sig2[k],
-                                              frac[k])
-            p_n += e_n
-            p_v += e_v
-            p_c += e_c
+    for c in range(rows.start.size - 1):
+        s0 = np.uint64(rows.start[c])
+        length = (rows.start[c + 1] - rows.start[c]) // ROW_LANES
+        r0 = np.uint64(c * ROW_LANES)
+        for q0 in range(0, length, ROW_PIECE):
+            q1 = min(q0 + ROW_PIECE, length)
+            contact.row_terms(law, g, rows, s0, q0, q1, r0, 0.0, terms, PIECE_SLOTS, acc)
+            for t in range((q1 - q0) * ROW_LANES):
+                f_x = terms[t]
+                f_y = terms[PIECE_SLOTS + t]
+                if f_x == 0.0 and f_y == 0.0:  # out of contact (or padding)
+                    continue
+                k = s0 + np.uint64(q0 * ROW_LANES + t)
+                i = grain[r0 + np.uint64(t % ROW_LANES)]
+                j = r_j[k]
+                dx = x[i] - x[j] + r_shift[k]
+                dy = y[i] - y[j]
+                add_branch(sums, y[i], y[j], dx, dy, f_x, f_y, inv_h, n_layers)
+                _, e_n, e_v, e_c = contact_energy(law, vdx, vdy, wd, i, j, dx, dy, r_sig2[k],
+                                                  r_frac[k])
+                p_n += e_n
+                p_v += e_v
+                p_c += e_c
     dissipation[0] += p_n
     dissipation[1] += p_v
     dissipation[2] += p_c

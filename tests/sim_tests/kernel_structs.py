@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from sim.kernels.contact_lj import N_CONSTANTS
-from sim.kernels.layout import Cells, Grains, Pairs, Params
+from sim.kernels import rows as rows_layout
+from sim.kernels.layout import ROW_LANES, Cells, Grains, Pairs, Params, Rows
 
 
 def grains(x, y, radius, n_mobile, **given) -> Grains:
@@ -21,6 +22,17 @@ def grains(x, y, radius, n_mobile, **given) -> Grains:
 def pairs(cap: int, index=np.uint32) -> Pairs:
     return Pairs(np.zeros(cap, index), np.zeros(cap, index), np.zeros(cap), np.zeros(cap),
                  np.zeros(cap), np.zeros((N_CONSTANTS, cap)), np.zeros(1, np.int64))
+
+
+def rows(pair_cap: int, n: int, n_mobile: int) -> Rows:
+    """The row layout's arrays for a list of pair_cap pairs among n grains."""
+    chunks = rows_layout.n_chunks(n_mobile)
+    slots = rows_layout.capacity(pair_cap, n_mobile)
+    return Rows(np.zeros(chunks + 1, np.int64), np.zeros(chunks * ROW_LANES, np.uint32),
+                np.zeros(slots, np.uint32), np.zeros(slots), np.zeros(slots), np.zeros(slots),
+                np.zeros((N_CONSTANTS, slots)), np.zeros(slots, np.uint32),
+                np.zeros(pair_cap, np.bool_), np.zeros(n, np.int64), np.zeros(n, np.int64),
+                np.zeros(n, np.int64))
 
 
 def cells(n: int, n_cells: int) -> Cells:

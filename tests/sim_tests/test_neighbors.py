@@ -176,7 +176,7 @@ def test_a_search_region_too_small_counts_every_pair_and_writes_only_its_slots(r
     eng = Engine(scene_from_dict(small_scene_data(neighbor={"sort_interval": 0})))
     eng.advance(300)
     law, g, pairs, cells, p = eng._law(), eng._grains(), eng._pairs(), eng._cells(), eng._params()
-    n = build_pairs(law, g, pairs, cells, p, eng._split().col_pair)
+    n = build_pairs(law, g, pairs, eng._rows(), cells, p, eng._split().col_pair)
     full = [a[:n].copy() for a in (pairs.i, pairs.j, pairs.shift, pairs.rc2)]
     grid = sort_into_cells(g, cells, p)
     out0 = 5
@@ -209,7 +209,7 @@ def test_build_pairs_on_random_points_with_many_sizes(small_radius):
     found = ks.pairs(cap, index=np.int64)
     col_pair = np.zeros(2000, np.int64)
     got = build_pairs(LJFrictional(100.0, 100.0, 0.5), ks.grains(x, y, radius, n_mobile, image_x=image),
-                      found, ks.cells(n, 1999), ks.params(period, skin, small_radius, radius.max()),
+                      found, ks.rows(cap, n, n_mobile), ks.cells(n, 1999), ks.params(period, skin, small_radius, radius.max()),
                       col_pair)
     np.testing.assert_allclose(x + image * period, x_given + (x_given * 0 + period)
                                * np.r_[np.arange(-5, 5), np.zeros(n - 10)], rtol=1e-13)

@@ -113,6 +113,12 @@ def test_parallel_build_gives_the_serial_pair_list(threads):
     assert int(par._n_pairs[0]) == n > 100
     for a, b in zip(eng._pair_arrays, par._pair_arrays):
         np.testing.assert_array_equal(a[:n], b[:n])
+    one, many = eng._rows(), par._rows()  # and the same row layout
+    slots = int(one.start[-1])
+    for f in ("start", "grain"):
+        np.testing.assert_array_equal(getattr(one, f), getattr(many, f))
+    for f in ("j", "shift", "rc2", "frac", "c", "pair"):
+        np.testing.assert_array_equal(getattr(one, f)[..., :slots], getattr(many, f)[..., :slots])
     slabs = par._slab_pair
     assert slabs[0] == 0 and slabs[-1] == n and np.all(np.diff(slabs) > 0)
     # the slabs hold (nearly) equal numbers of grains: the threads' shares of the list
@@ -122,28 +128,33 @@ def test_parallel_build_gives_the_serial_pair_list(threads):
 @pytest.mark.parametrize("threads,sections", [
     (2, {}), (3, {"grains": {"n_large": 20, "d_large": 3.0}, "chute": {"height": 80.0}}),
     (4, {"chute": {"length": 40.0}, "grains": {"n_small": 400}}),
-    (8, {})])  # 15 cell columns: some slabs are narrower than the stencil
-def test_grains_shared_by_two_slabs_are_exactly_the_flagged_ones(threads, sections):
-    """What makes the threaded force loop race-free and serial-ordered: a pair's grain is
-    flagged (its terms added after the threads, in list order) exactly when pairs of two
-    slabs touch it (periodic wrap and big grains' wide stencil included), and the flagged
-    pairs have their slots in list order."""
+    (8, {})])  # 15 cell columns: some shares are narrower than the stencil
+def test_grains_shared_by_two_threads_are_exactly_the_marked_ones(threads, sections):
+    """What makes the threaded force loop race-free and serial-ordered: a grain is marked
+    (its terms set aside and added after the threads, in the serial order) exactly when the
+    row chunks of two threads touch it, as a lane or as a partner (periodic wrap and big
+    grains included); the chunks that touch a marked grain are flagged, and each thread's
+    set-aside terms start where the previous thread's end."""
     eng = _flow(_engine(threads, **sections), flow=200)
     assert eng.parallel
-    slabs, n = eng._slab_pair, int(eng._n_pairs[0])
-    assert slabs[-1] == n and slabs.size == threads + 1
-    pi, pj = eng._pair_i[:n].astype(np.int64), eng._pair_j[:n].astype(np.int64)
-    slab = np.searchsorted(slabs, np.arange(n), side="right") - 1
-    touching = {}
-    for k in range(n):
-        for g in (pi[k], pj[k]):
-            touching.setdefault(g, set()).add(slab[k])
-    shared = {g for g, t in touching.items() if len(t) > 1}
-    flags = eng._pair_flags[:n]
-    np.testing.assert_array_equal(flags & 1 > 0, np.isin(pi, list(shared)))
-    np.testing.assert_array_equal(flags & 2 > 0, np.isin(pj, list(shared)))
+    rows, m = eng._rows(), eng.state.n_mobile
+    part, start = eng._split_part, rows.start
+    chunks = start.size - 1
+    assert part[0] == 0 and part[-1] == chunks and part.size == threads + 1
+    touching, per_chunk = {}, []
+    for c in range(chunks):
+        t = np.searchsorted(part, c, side="right") - 1
+        lanes = [int(a) for a in rows.grain[8 * c: min(8 * c + 8, m)]]
+        partners = [int(j) for j in rows.j[start[c]:start[c + 1]]]
+        per_chunk.append((lanes, partners))
+        for a in lanes + partners:
+            touching.setdefault(a, set()).add(t)
+    shared = {a for a, ts in touching.items() if len(ts) > 1}
     assert shared, "no grain is shared: the test did not test anything"
-    n_slots = int(eng._defer_base[-1])
-    np.testing.assert_array_equal(eng._defer_pair[:n_slots], np.flatnonzero(flags))
-    np.testing.assert_array_equal(eng._defer_base[:-1], np.searchsorted(np.flatnonzero(flags),
-                                                                         slabs[:-1]))
+    np.testing.assert_array_equal(np.flatnonzero(eng._grain_mask), sorted(shared))
+    terms = [sum(a in shared for a in lanes + partners) for lanes, partners in per_chunk]
+    np.testing.assert_array_equal(eng._chunk_flags > 0, np.array(terms) > 0)
+    ends = np.concatenate([[0], np.cumsum(terms)])
+    np.testing.assert_array_equal(eng._defer_base, ends[part])
+    # the shares hold (nearly) equal numbers of slots
+    assert np.diff(start[part]).min() > 0.5 * start[-1] / threads

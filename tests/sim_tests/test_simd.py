@@ -1,5 +1,6 @@
-"""The force loop's block passes: vectorised where Numba has the noalias flag, and the same
-forces, bit for bit, as the same code compiled as a plain scalar loop (the fallback).
+"""The force loop's row pass: vectorised where Numba has the noalias flag, and the same
+forces, bit for bit, as the same code compiled as a plain scalar loop (the fallback); and
+the kick and drift loops' vectorisation.
 
 Only the machine code is inspected here, never the clock (speed: scripts/bench_step.py).
 """
@@ -15,124 +16,71 @@ from sim_scenes import small_scene_data
 
 from sim.config import scene_from_dict
 from sim.engine import Engine
-from sim.kernels import _jit, contact, contact_lj
-from sim.kernels.forces import RUN_SUMS_MAX_PAIRS, add_block, pair_forces
-from sim.kernels.layout import BLOCK
-
-BLOCKS = {True: contact_lj.frictional_block, False: contact_lj.frictionless_block}
+from sim.kernels import _jit
+from sim.kernels.forces import PIECE_SLOTS, row_forces
 
 
-def _block_args(eng: Engine):
-    """A block pass's arguments for the engine's first block of pairs (its own buffer)."""
-    buf = np.zeros(contact_lj.FRICTIONAL.n_out * BLOCK)
-    return eng._law(), eng._grains(), eng._pairs(), np.uint64(0), BLOCK, 0.0, buf
+def _row_args(eng: Engine, first=0, last=None):
+    """`row_forces`'s arguments for chunks first..last of the engine's layout (serial: no
+    grain set aside), with a buffer of its own."""
+    rows, split = eng._rows(), eng._split()
+    width = eng._n_terms * PIECE_SLOTS
+    buf = np.zeros_like(split.bufs[0])
+    last = rows.start.size - 1 if last is None else last
+    return (eng._law(), eng._grains(), rows, first, last, 0.0, buf[:width], buf[width:],
+            split.chunk_flags, split.mask, split.defer, split.defer_grain, 0)
 
 
 def _engine(rotation: bool) -> Engine:
-    """Some 800 grains: a few blocks of pairs, the last one partial."""
+    """Some 800 grains, settled: most listed pairs in contact."""
     eng = Engine(scene_from_dict(small_scene_data(contact={"rotation": rotation},
                                                   grains={"n_small": 800, "n_large": 8},
                                                   chute={"length": 40.0, "height": 60.0})))
-    eng.advance(1500)  # settled: most listed pairs in contact
+    eng.advance(1500)
     return eng
+
+
+def _forces(eng: Engine, fn, pieces=1):
+    """The forces fn (a compiled `row_forces`) adds from zero, over the chunks in
+    ``pieces`` calls."""
+    g = eng._grains()
+    for a in (g.fx, g.fy, g.torque):
+        a[:] = 0.0
+    chunks = eng._rows().start.size - 1
+    cuts = np.linspace(0, chunks, pieces + 1).astype(int)
+    for c0, c1 in zip(cuts[:-1], cuts[1:]):
+        fn(*_row_args(eng, c0, c1))
+    return np.concatenate([g.fx.copy(), g.fy.copy(), g.torque.copy()])
 
 
 @pytest.mark.skipif(not _jit.NOALIAS, reason="this Numba has no noalias flag: scalar fallback")
 @pytest.mark.parametrize("rotation", [True, False], ids=["frictional", "frictionless"])
-def test_block_pass_is_vectorised(rotation):
+def test_row_pass_is_vectorised(rotation):
     eng = _engine(rotation)
-    ops = _jit.packed_ops(BLOCKS[rotation], *_block_args(eng))
+    ops = _jit.packed_ops(row_forces, *_row_args(eng))
     assert ops["vdivpd"] >= 1 and ops["vfmadd"] >= 1, ops
     if rotation:  # the frictional law needs r itself: a packed square root
         assert ops["vsqrtpd"] >= 1, ops
 
 
 @pytest.mark.parametrize("rotation", [True, False], ids=["frictional", "frictionless"])
-def test_block_pass_compiled_scalar_gives_the_same_forces(rotation):
+def test_row_pass_compiled_scalar_gives_the_same_forces(rotation):
     """The fallback (the same source without noalias) and the vectorised pass agree bit for
     bit: the vector lanes do the scalar arithmetic, rounding included."""
     eng = _engine(rotation)
-    law, g, pairs = eng._law(), eng._grains(), eng._pairs()
-    plain = njit(error_model="numpy", fastmath=_jit.FASTMATH)(BLOCKS[rotation].py_func)
-    n = int(pairs.count[0])
-    assert n > 2 * BLOCK and n % BLOCK  # several blocks, the last one partial
-
-    def terms(block):
-        out = []
-        for b0 in range(0, n, BLOCK):
-            buf = np.zeros(contact_lj.FRICTIONAL.n_out * BLOCK)
-            block(law, g, pairs, np.uint64(b0), min(BLOCK, n - b0), 0.0, buf)
-            out.append(buf)
-        return np.concatenate(out)
-    vectorised = terms(BLOCKS[rotation])
-    np.testing.assert_array_equal(terms(plain), vectorised)
-    assert np.count_nonzero(vectorised[:BLOCK]) > BLOCK / 4  # in contact: nonzero terms
+    plain = njit(error_model="numpy", fastmath=_jit.FASTMATH)(row_forces.py_func)
+    vectorised = _forces(eng, row_forces)
+    assert np.count_nonzero(vectorised) > eng.state.n_mobile / 2  # contacts: nonzero forces
+    np.testing.assert_array_equal(_forces(eng, plain), vectorised)
 
 
-def test_forces_of_the_block_loop_are_those_of_a_pair_by_pair_loop():
-    """Block boundaries change nothing: all pairs in one call or pair by pair. In blocks,
-    the scatter holds a grain's sums in registers over its run of pairs (`add_block`); one
-    pair a call, every term goes through memory."""
-    eng = _engine(True)
-    law, g, pairs, split = eng._law(), eng._grains(), eng._pairs(), eng._split()
-    n = int(pairs.count[0])
-    first = pairs.i[:n]
-    assert np.mean(first[1:] == first[:-1]) > 0.3  # runs of pairs sharing their first grain
-    forces = []
-    for step in (n, 1):
-        for a in (g.fx, g.fy, g.torque):
-            a[:] = 0.0
-        for k0 in range(0, n, step):
-            pair_forces(law, g, pairs, split, 0, k0, min(k0 + step, n), 0.0, split.bufs[0], 0)
-        forces.append(np.concatenate([g.fx.copy(), g.fy.copy(), g.torque.copy()]))
-    np.testing.assert_array_equal(forces[0], forces[1])
-
-
-def test_a_list_too_long_for_run_sums_is_added_pair_by_pair_with_the_same_bits():
-    """A share of the list longer than RUN_SUMS_MAX_PAIRS takes the pairwise scatter in
-    `pair_forces`; its forces equal those of the run-holding scatter over the same blocks."""
-    eng = Engine(scene_from_dict(small_scene_data(
-        grains={"n_small": 22000, "n_large": 220, "fill_fraction": 0.5},
-        chute={"length": 600.0, "height": 70.0})))
-    eng.advance(1500)  # half a second: ~43,000 pairs
-    law, g, pairs, split = eng._law(), eng._grains(), eng._pairs(), eng._split()
-    n = int(pairs.count[0])
-    assert n > RUN_SUMS_MAX_PAIRS
-    forces = []
-    for run in (lambda: pair_forces(law, g, pairs, split, 0, 0, n, 0.0, split.bufs[0], 0),
-                lambda: _forces_via_blocks(law, g, pairs, n, split.bufs[0])):
-        for a in (g.fx, g.fy, g.torque):
-            a[:] = 0.0
-        run()
-        forces.append(np.concatenate([g.fx.copy(), g.fy.copy(), g.torque.copy()]))
-    np.testing.assert_array_equal(forces[0], forces[1])
-
-
-@njit(error_model="numpy", fastmath=_jit.FASTMATH)
-def _forces_via_blocks(law, g, pairs, n, buf):
-    for b0 in range(0, n, BLOCK):
-        m = min(BLOCK, n - b0)
-        contact.block(law, g, pairs, np.uint64(b0), m, 0.0, buf)
-        add_block(law, g, pairs, np.uint64(b0), m, buf)
-
-
-def test_frictionless_scalar_loop_gives_the_forces_of_its_block_pass():
-    """The frictionless law's scalar loop (taken by blocks no thread shares) and its block
-    pass with the scatter (taken by blocks a thread shares) add the same bits."""
-    eng = _engine(False)
-    law, g, pairs, split = eng._law(), eng._grains(), eng._pairs(), eng._split()
-    n = int(pairs.count[0])
-    forces = []
-    for via_blocks in (False, True):
-        g.fx[:] = 0.0
-        g.fy[:] = 0.0
-        if via_blocks:
-            _forces_via_blocks(law, g, pairs, n, np.zeros(contact_lj.FRICTIONAL.n_out * BLOCK))
-        else:
-            pair_forces(law, g, pairs, split, 0, 0, n, 0.0, split.bufs[0], 0)
-        forces.append(np.concatenate([g.fx.copy(), g.fy.copy()]))
-    assert np.count_nonzero(forces[0]) > n / 4
-    np.testing.assert_array_equal(forces[0], forces[1])
+@pytest.mark.parametrize("rotation", [True, False], ids=["frictional", "frictionless"])
+def test_chunk_boundaries_between_calls_change_nothing(rotation):
+    """A thread's share of the chunks is a call of its own: cutting the layout into calls
+    (as the threads do) gives the forces of one call, bit for bit."""
+    eng = _engine(rotation)
+    np.testing.assert_array_equal(_forces(eng, row_forces, pieces=7),
+                                  _forces(eng, row_forces))
 
 
 @pytest.mark.parametrize("extra", [{}, {"protocol": {"damping_velocity": "predicted"}},

@@ -42,7 +42,7 @@ def _one_sample(eng: Engine):
     p = eng._params()
     sums = np.zeros((eng.n_layers, N_STRESS_SUMS))
     base = np.zeros(2)
-    sample_stress(eng._law(), eng._grains(), eng._pairs(), p, np.zeros_like(eng._bufs[0]),
+    sample_stress(eng._law(), eng._grains(), eng._rows(), p, np.zeros_like(eng._bufs[0]),
                   sums, base, np.zeros(3))
     return p, sums, base
 

@@ -1,0 +1,135 @@
+"""The pair list laid out as rows of grains, for the vectorised force loop.
+
+The force loop (`sim.kernels.forces`) computes ROW_LANES pairs at once, one in each lane of a
+vector. Taken straight from the pair list, the eight pairs of a vector need the data of 16
+grains through indexed (gather) loads, and the forces on the pairs' first grains are added
+one pair at a time. Laid out in rows (`sim.kernels.layout.Rows`), the eight lanes are eight
+different grains, the same for every slot of their chunk: their positions and velocities
+are loaded once a chunk and their force sums stay in vector registers, so a pair costs the
+gathers of its partner only (measured on the developed base flow: the force loop 0.78 of the
+pair-list loop's time at 2,020 grains, 0.63 at 202,000).
+
+The padding is what the layout costs: a chunk is as long as its longest row. Two choices
+keep it small (slots a pair, developed base flow: 1.59 with every pair in its first grain's
+row and the rows in grain order; 1.03 with both):
+- each pair goes to the row of whichever of its grains holds fewer pairs so far, in list
+  order (greedy: the rows then hold 3 or 4 pairs where they held 0 to 8); a fixed base disk
+  never has a row (its pairs go to their mobile grain), so that a base disk is touched only
+  by the chunks of the grains above it, which keeps the threads' shares apart (the base
+  disks are stored after all the mobile grains, but lie along the whole chute);
+- within each window of SORT_WINDOW grains (neighbours in storage, which is cell order) the
+  rows are ordered by length, longest first, so that a chunk holds rows of one length.
+
+Everything here is a function of the pair list and the radii alone, in a fixed order, so the
+layout, and with it the forces, do not depend on the number of threads, and a run restored
+from a checkpoint (which holds the pair list) has the same layout.
+"""
+
+import numpy as np
+
+from sim.kernels._jit import helper
+from sim.kernels.layout import ROW_LANES
+
+# Grains whose rows are ordered by length among themselves (a multiple of ROW_LANES): long
+# enough to find rows of equal length, short enough to keep a chunk's grains neighbours.
+SORT_WINDOW = 128
+
+
+def capacity(pair_capacity: int, n_mobile: int) -> int:
+    """Slots to allocate for a pair list of ``pair_capacity`` (the padding measured on the
+    developed flows is 3-25 %; the build asks for more when a layout needs it)."""
+    return 2 * pair_capacity + ROW_LANES * n_chunks(n_mobile)
+
+
+def n_chunks(n_mobile: int) -> int:
+    """Chunks of the layout: the mobile grains' rows, ROW_LANES a chunk."""
+    return -(-n_mobile // ROW_LANES)
+
+
+@helper
+def build_rows(g, pairs, rows, n_pairs):
+    """Lay out pairs 0 <= k < n_pairs as rows (module docstring); returns the number of
+    slots the layout needs, which may exceed the arrays (then nothing past them is stored,
+    and the caller grows them and builds again)."""
+    r = rows
+    n = g.x.size
+    m = g.n_mobile  # the rows: the mobile grains'
+    load, place, fill = r.load, r.place, r.fill
+    for a in range(n):
+        load[a] = 0
+        fill[a] = 0
+    for k in range(n_pairs):  # each pair to the shorter row so far (no branch: a coin toss)
+        a = pairs.i[k]
+        b = pairs.j[k]  # b > a: a base disk (index >= n_mobile) is always b, and gets no row
+        flip = (load[b] < load[a]) & (b < m)
+        r.flip[k] = flip
+        load[a] += 1 - flip
+        load[b] += flip
+    count = np.zeros(64, np.int64)
+    for w0 in range(0, m, SORT_WINDOW):  # rows by length within each window: counting sort
+        w1 = min(w0 + SORT_WINDOW, m)
+        longest = 0
+        for a in range(w0, w1):
+            longest = max(longest, load[a])
+        if longest >= count.size:
+            count = np.zeros(longest + 1, np.int64)
+        for length in range(longest + 1):
+            count[length] = 0
+        for a in range(w0, w1):
+            count[longest - load[a]] += 1
+        lane = w0
+        for key in range(longest + 1):
+            held = count[key]
+            count[key] = lane
+            lane += held
+        for a in range(w0, w1):
+            key = longest - load[a]
+            lane = count[key]
+            count[key] = lane + 1
+            r.grain[lane] = a
+            place[a] = lane
+    for lane in range(m, r.grain.size):  # lanes past the last mobile grain: no pairs
+        r.grain[lane] = r.grain[m - 1]
+    chunks = r.start.size - 1
+    r.start[0] = 0
+    for c in range(chunks):
+        longest = 0
+        for lane in range(c * ROW_LANES, min((c + 1) * ROW_LANES, m)):
+            longest = max(longest, load[r.grain[lane]])
+        r.start[c + 1] = r.start[c] + longest * ROW_LANES
+    slots = r.start[chunks]
+    if slots > r.j.size:
+        return slots
+    for k in range(n_pairs):
+        a = pairs.i[k]
+        b = pairs.j[k]
+        flip = r.flip[k]
+        row = b if flip else a
+        other = a if flip else b
+        shift = -pairs.shift[k] if flip else pairs.shift[k]
+        lane = place[row]
+        s = r.start[lane // ROW_LANES] + fill[row] * ROW_LANES + lane % ROW_LANES
+        fill[row] += 1
+        r.j[s] = other
+        r.shift[s] = shift
+        r.rc2[s] = pairs.rc2[k]
+        # the build's R_a / (R_a + R_b), for the row's grain
+        r.frac[s] = g.radius[row] / (g.radius[a] + g.radius[b])
+        for q in range(r.c.shape[0]):
+            r.c[q, s] = pairs.c[q, k]
+        r.pair[s] = k
+    for c in range(chunks):  # the padding: inert slots (never in contact, zero terms)
+        length = (r.start[c + 1] - r.start[c]) // ROW_LANES
+        for lane in range(c * ROW_LANES, (c + 1) * ROW_LANES):
+            a = r.grain[lane]
+            held = fill[a] if lane < m else 0
+            for q in range(held, length):
+                s = r.start[c] + q * ROW_LANES + lane % ROW_LANES
+                r.j[s] = a
+                r.shift[s] = 0.0
+                r.rc2[s] = 0.0
+                r.frac[s] = 0.0
+                for q2 in range(r.c.shape[0]):
+                    r.c[q2, s] = 0.0
+                r.pair[s] = 0
+    return slots
