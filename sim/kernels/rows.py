@@ -30,7 +30,8 @@ import numpy as np
 from sim.kernels._jit import helper
 from sim.kernels.layout import ROW_LANES
 
-# Grains whose rows are ordered by length among themselves (a multiple of ROW_LANES): long
+# Grains whose rows are ordered by length among themselves (a multiple of ROW_LANES, so
+# that a window holds whole chunks and a chunk's first row is its longest): long
 # enough to find rows of equal length, short enough to keep a chunk's grains neighbours.
 SORT_WINDOW = 128
 
@@ -92,11 +93,8 @@ def build_rows(g, pairs, rows, n_pairs):
         r.grain[lane] = r.grain[m - 1]
     chunks = r.start.size - 1
     r.start[0] = 0
-    for c in range(chunks):
-        longest = 0
-        for lane in range(c * ROW_LANES, min((c + 1) * ROW_LANES, m)):
-            longest = max(longest, load[r.grain[lane]])
-        r.start[c + 1] = r.start[c] + longest * ROW_LANES
+    for c in range(chunks):  # a chunk's first row is its longest (windows hold whole chunks)
+        r.start[c + 1] = r.start[c] + load[r.grain[c * ROW_LANES]] * ROW_LANES
     slots = r.start[chunks]
     if slots > r.j.size:
         return slots
@@ -113,8 +111,9 @@ def build_rows(g, pairs, rows, n_pairs):
         r.j[s] = other
         r.shift[s] = shift
         r.rc2[s] = pairs.rc2[k]
-        # the build's R_a / (R_a + R_b), for the row's grain
-        r.frac[s] = g.radius[row] / (g.radius[a] + g.radius[b])
+        # R_row / (R_a + R_b): the contact point's fraction of r from the row's grain (seen
+        # from b it is what the law takes as b's lever arm, r - frac r, divided by r)
+        r.frac[s] = 1.0 - pairs.frac[k] if flip else pairs.frac[k]
         for q in range(r.c.shape[0]):
             r.c[q, s] = pairs.c[q, k]
         r.pair[s] = k
