@@ -59,7 +59,7 @@ def test_every_pair_sits_once_in_the_row_of_one_of_its_grains(sections):
         assert (a, rows.j[s]) == ((j, i) if flip else (i, j))
         assert rows.shift[s] == (-eng._pair_shift[k] if flip else eng._pair_shift[k])
         assert rows.rc2[s] == eng._pair_rc2[k] and rows.c[0, s] == eng._pair_law[0, k]
-        assert rows.frac[s] == s_.radius[a] / (s_.radius[i] + s_.radius[j])
+        assert rows.frac[s] == (1.0 - eng._pair_frac[k] if flip else eng._pair_frac[k])
         order.setdefault(a, []).append((s, k))
     np.testing.assert_array_equal(seen, 1)  # each pair exactly once
     for a, held in order.items():  # a row holds its pairs in list order, slot after slot
