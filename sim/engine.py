@@ -99,7 +99,7 @@ class Engine:
         n_chunks = rows_layout.n_chunks(self.state.n_mobile)
         self._row_start = np.zeros(n_chunks + 1, np.int64)
         self._row_grain = np.zeros(n_chunks * ROW_LANES, INDEX)
-        self._row_load, self._row_place, self._row_fill = (np.zeros(n, np.int64) for _ in range(3))
+        self._row_load, self._row_place = np.zeros(n, np.int64), np.zeros(n, np.int64)
         self._chunk_flags = np.zeros(n_chunks, np.uint8)  # chunks touching shared grains (threads)
         self._grow_pairs(4 * n)
         self._n_pairs = np.zeros(1, np.int64)
@@ -318,7 +318,7 @@ class Engine:
     def _rows(self) -> Rows:
         return Rows(self._row_start, self._row_grain, self._row_j, self._row_shift, self._row_rc2,
                     self._row_frac, self._row_law, self._row_pair, self._row_flip, self._row_load,
-                    self._row_place, self._row_fill)
+                    self._row_place)
 
     def _cells(self) -> Cells:
         return Cells(self._cell_of, self._cell_start, self._cell_fill, self._cell_items)

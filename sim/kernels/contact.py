@@ -4,13 +4,12 @@ has: a law is chosen by the type of its parameter namedtuple, at compile time.
 A law lives in one module (`sim.kernels.contact_lj` is the LJ law of docs/model.md) that
 gives,
 for each variant (with or without the transverse force): its parameter namedtuple, a
-``VARIANTS`` entry with ``rotates`` (does it apply torques), ``n_out`` (rows of force terms
-a pair leaves in the block buffer), ``block`` (the law over a block of pairs), ``add_i``,
-``add_j`` (add a pair's terms to its grains), ``load_i``, ``sum_i``, ``store_i`` (``add_i``
-in three steps, to hold a grain's sums in registers over several pairs), ``scalar`` (None,
-or a plain loop over pairs that adds to the grains directly, for a law too cheap to gain
-from the block pass),
-``energy`` (a pair's elastic energy and the power its forces dissipate); and, for the
+``VARIANTS`` entry with ``rotates`` (does it apply torques), ``n_terms`` (rows of terms a
+slot leaves in the force buffer), ``n_sums`` (the sums a grain receives: 3 with a torque,
+else 2), ``row_terms`` (the law over the slots of one chunk of the row layout, vectorised
+across its lanes, `sim.kernels.forces`), ``j_terms`` and ``lane_sums`` (what a slot adds to
+its partner, what a lane's row adds to its grain, as tuples), ``add`` (add such a tuple to
+a grain), ``energy`` (a pair's elastic energy and the power its forces dissipate); and, for the
 whole law, ``N_CONSTANTS`` and ``pair_constants`` (what the pair-list build stores per
 pair), ``parameters`` (from the scene's [contact] section) and ``repulsion``,
 ``stiffness``, ``contact_stiffness`` (plain Python, for the dt check in `sim.stability`).

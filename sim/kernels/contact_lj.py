@@ -8,9 +8,10 @@ lists the laws):
   spin, ``LJFrictionless`` without, for scenes with ``contact.rotation = false``, mu = 0 or
   gamma_s = 0, which then pay nothing for it);
 - the per-pair constants the pair-list build stores (`pair_constants`: sigma_ij**2);
-- the block pass: the law over a block of listed pairs, vectorised (`sim.kernels._jit.simd`),
-  writing each pair's force terms into rows of a block buffer, and how those terms are
-  added to the pair's two grains (`add_i`, `add_j`);
+- the row pass: the law over the slots of a chunk of the row layout (`sim.kernels.rows`),
+  one lane a grain, vectorised by the force loop's noalias kernel (`sim.kernels.forces`),
+  writing the partners' terms into rows of a buffer and the lanes' sums (`row_terms`), and
+  how those are added to the grains (`j_terms`, `lane_sums`, `add`);
 - the pair's elastic energy and the power its forces dissipate (`frictional_energy`,
   `frictionless_energy`), for the energy balance of runs with ``output.stress``;
 - the force and stiffness behind the stability limit on dt (`repulsion`, `stiffness`,

@@ -30,18 +30,19 @@ Grains = namedtuple("Grains", [
 Pairs = namedtuple("Pairs", ["i", "j", "shift", "rc2", "frac", "c", "count"])
 
 # The pair list laid out again as rows of grains, for the force loop (`sim.kernels.rows`).
-# Each pair sits in the row of one of its two grains (``flip``: of j). The rows are cut into
-# chunks of ROW_LANES consecutive rows (lanes): chunk c owns slots start[c] <= s < start[c + 1],
-# and slot start[c] + q ROW_LANES + lane holds the q-th pair of the row in that lane, so that
-# a vector of ROW_LANES slots has ROW_LANES different grains; a row shorter than its chunk's
-# longest is padded with inert slots (rc2 = 0, partner = the row's own grain). grain: the
-# grain of each lane (chunks x ROW_LANES; lanes past the last grain repeat a grain and hold no
-# pair); j: the partner; shift, rc2, frac, c: the pair's constants seen from the row's grain;
-# pair: the pair's index in the list; load, place, fill: per-grain scratch of the build.
+# Each pair sits in the row of one of its two grains (``flip``: of j; a fixed base disk has
+# no row). The mobile grains' rows are cut into chunks of ROW_LANES rows (lanes): chunk c
+# owns slots start[c] <= s < start[c + 1], and slot start[c] + q ROW_LANES + lane holds the
+# q-th pair of the row in that lane, so that a vector of ROW_LANES slots has ROW_LANES
+# different grains; a row shorter than its chunk's longest is padded with inert slots
+# (rc2 = 0, partner = the row's own grain). grain: the grain of each lane (chunks x
+# ROW_LANES; lanes past the last mobile grain repeat a grain and hold no pair); j: the
+# partner; shift, rc2, frac, c: the pair's constants seen from the row's grain;
+# pair: the pair's index in the list; load, place: per-grain scratch of the build.
 # Written by the pair-list build only, after the list. (A structure of its own, not a field of
 # ``Pairs``: Numba's threaded loops take structures of arrays, not structures of structures.)
 Rows = namedtuple("Rows", ["start", "grain", "j", "shift", "rc2", "frac", "c", "pair", "flip",
-                           "load", "place", "fill"])
+                           "load", "place"])
 
 # Cell-list scratch of the build: cell of each grain, counting-sort offsets, grains by cell.
 Cells = namedtuple("Cells", ["of", "start", "fill", "items"])

@@ -98,7 +98,10 @@ def build_pairs(law, g, pairs, rows, cells, p, col_pair):
     ``cells`` is scratch; its start array (max_cells + 1) caps the row count. When more
     pairs exist than the arrays hold, the count is still returned in full (the caller grows
     the buffers and calls again) but only as many are stored. col_pair[c] (n_cols + 1) gets
-    the index of the first pair found from cell column c.
+    the index of the first pair found from cell column c. Then the list is laid out as rows
+    for the force loop (`sim.kernels.rows`); when that layout needs more slots than ``rows``
+    holds, the return value is a pair count above the list's capacity (the caller sizes the
+    layout from the list: growing the list grows it).
     """
     grid = sort_into_cells(g, cells, p)
     n_cols = grid[0]

@@ -55,17 +55,28 @@ def build_rows(g, pairs, rows, n_pairs):
     r = rows
     n = g.x.size
     m = g.n_mobile  # the rows: the mobile grains'
-    load, place, fill = r.load, r.place, r.fill
+    load, place = r.load, r.place
     for a in range(n):
         load[a] = 0
-        fill[a] = 0
-    for k in range(n_pairs):  # each pair to the shorter row so far (no branch: a coin toss)
+    # each pair to the shorter row so far (no branch on the outcome: a coin toss). The list
+    # holds a grain's pairs mostly one after another: grain a's count is held over its run
+    # (through memory, each pair would wait for the store of the one before)
+    cur = pairs.i[0] if n_pairs > 0 else 0
+    held = 0
+    for k in range(n_pairs):
         a = pairs.i[k]
         b = pairs.j[k]  # b > a: a base disk (index >= n_mobile) is always b, and gets no row
-        flip = (load[b] < load[a]) & (b < m)
+        if a != cur:
+            load[cur] += held
+            cur = a
+            held = 0
+        lb = load[b]
+        flip = (lb < load[a] + held) & (b < m)
         r.flip[k] = flip
-        load[a] += 1 - flip
-        load[b] += flip
+        held += 1 - flip
+        load[b] = lb + flip
+    if n_pairs > 0:
+        load[cur] += held
     count = np.zeros(64, np.int64)
     for w0 in range(0, m, SORT_WINDOW):  # rows by length within each window: counting sort
         w1 = min(w0 + SORT_WINDOW, m)
@@ -98,6 +109,8 @@ def build_rows(g, pairs, rows, n_pairs):
     slots = r.start[chunks]
     if slots > r.j.size:
         return slots
+    for lane in range(m):  # place: now the slot of the next pair of each row
+        place[r.grain[lane]] = r.start[lane // ROW_LANES] + lane % ROW_LANES
     for k in range(n_pairs):
         a = pairs.i[k]
         b = pairs.j[k]
@@ -105,9 +118,8 @@ def build_rows(g, pairs, rows, n_pairs):
         row = b if flip else a
         other = a if flip else b
         shift = -pairs.shift[k] if flip else pairs.shift[k]
-        lane = place[row]
-        s = r.start[lane // ROW_LANES] + fill[row] * ROW_LANES + lane % ROW_LANES
-        fill[row] += 1
+        s = place[row]
+        place[row] = s + ROW_LANES
         r.j[s] = other
         r.shift[s] = shift
         r.rc2[s] = pairs.rc2[k]
@@ -121,7 +133,7 @@ def build_rows(g, pairs, rows, n_pairs):
         length = (r.start[c + 1] - r.start[c]) // ROW_LANES
         for lane in range(c * ROW_LANES, (c + 1) * ROW_LANES):
             a = r.grain[lane]
-            held = fill[a] if lane < m else 0
+            held = load[a] if lane < m else 0
             for q in range(held, length):
                 s = r.start[c] + q * ROW_LANES + lane % ROW_LANES
                 r.j[s] = a

@@ -1,10 +1,11 @@
 """Layer stresses and the force of the grains on the base, sampled in the run loop.
 
 Taken right after a force evaluation (every ``output.stress_stride`` steps, only in scenes
-with ``output.stress = true``), from the forces the dynamics uses: the contact law's block
-pass is evaluated again on the same positions and damping velocities, so each pair's force
-is, bit for bit, the one just applied (rows 0 and 1 of every law's block buffer are the
-force on grain i, `sim.kernels.contact`).
+with ``output.stress = true``), from the forces the dynamics uses: the contact law's row
+pass is evaluated again on the same positions and damping velocities, over the same row
+layout, so each pair's force is, bit for bit, the one just applied (rows 0 and 1 of every
+law's force buffer are the force on the row's grain, `sim.kernels.contact`; a pair's
+branch vector is taken from that grain to its partner).
 
 Per layer of height h (the profile layers) the sums are
 
