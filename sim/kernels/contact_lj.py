@@ -116,7 +116,9 @@ def frictionless_pair(law, dx, dy, r2, dvx, dvy, sig2):
 # The row pass (`sim.kernels.forces`): rows of the force buffer, one column a slot of the
 # piece of a chunk being computed (`sim.kernels.layout.Rows`): the force on the row's grain
 # (x, y) and, frictional only, the torque on the partner; and rows of the lane sums (ROW_LANES
-# each): the force (and torque) sums of the lanes' grains, then each lane's last deep slot.
+# each): the force (and torque) sums of the lanes' grains, then each lane's least
+# r**2 - deep2 r_c**2 (negative: a pair closer than the overlap bound, which the force loop
+# then looks for).
 GX, GY, TJ = range(3)
 SX, SY, ST = range(3)
 
@@ -124,7 +126,8 @@ SX, SY, ST = range(3)
 @inline
 def frictional_row_terms(law, g, rows, s0, q0, q1, r0, deep2, buf, stride, acc):
     """Pairs q0 <= q < q1 of the rows of the chunk whose slots start at s0 and whose lanes
-    start at r0: terms into buf (column (q - q0) ROW_LANES + lane), the lanes' sums into acc.
+    start at r0: terms into buf (column (q - q0) ROW_LANES + lane), the lanes' sums and
+    least r**2 - deep2 r_c**2 into acc.
     A slot out of contact (r >= r_c, the padding included) gives zero terms: no branch, so
     that LLVM computes the ROW_LANES lanes as one vector; the lanes' grains are loaded once,
     their partners through gathers."""
@@ -152,8 +155,7 @@ def frictional_row_terms(law, g, rows, s0, q0, q1, r0, deep2, buf, stride, acc):
             acc[SX * ROW_LANES + lane] += gx
             acc[SY * ROW_LANES + lane] += gy
             acc[ST * ROW_LANES + lane] -= a_i * f_t
-            last = acc[deep_row + lane]
-            acc[deep_row + lane] = max(last, np.float64(s) if r2 < deep2 * rc2 else last)
+            acc[deep_row + lane] = min(acc[deep_row + lane], r2 - deep2 * rc2)
 
 
 @inline
@@ -201,8 +203,7 @@ def frictionless_row_terms(law, g, rows, s0, q0, q1, r0, deep2, buf, stride, acc
             buf[GY * stride + t] = gy
             acc[SX * ROW_LANES + lane] += gx
             acc[SY * ROW_LANES + lane] += gy
-            last = acc[deep_row + lane]
-            acc[deep_row + lane] = max(last, np.float64(s) if r2 < deep2 * rc2 else last)
+            acc[deep_row + lane] = min(acc[deep_row + lane], r2 - deep2 * rc2)
 
 
 @inline

@@ -64,7 +64,7 @@ def row_forces(law, g, rows, c0, c1, deep2, buf, acc, flags, mask, defer, defer_
     n_sums = contact.n_sums(law)
     deep_row = n_sums * ROW_LANES
     for lane in range(ROW_LANES):
-        acc[deep_row + lane] = -1.0
+        acc[deep_row + lane] = 0.0
     for c in range(c0, c1):
         s0 = np.uint64(rows.start[c])
         length = (rows.start[c + 1] - rows.start[c]) // ROW_LANES
@@ -89,10 +89,27 @@ def row_forces(law, g, rows, c0, c1, deep2, buf, acc, flags, mask, defer, defer_
                 slot = put_aside(defer, slot, a, defer_grain, sums)
             else:
                 contact.add(law, g, a, sums)
-    deep = -1
+    closest = 0.0
     for lane in range(ROW_LANES):
-        deep = max(deep, np.int64(acc[deep_row + lane]))
-    return deep, slot
+        closest = min(closest, acc[deep_row + lane])
+    return (last_deep_slot(g, rows, c0, c1, deep2) if closest < 0.0 else -1), slot
+
+
+@helper
+def last_deep_slot(g, rows, c0, c1, deep2):
+    """The last slot of chunks c0 <= c < c1 closer than sqrt(deep2) r_c, or -1: looked for
+    only when the row pass saw one (a deep overlap stops the run), so that the pass itself
+    keeps a running minimum, not the slot."""
+    deep = -1
+    for c in range(c0, c1):
+        for s in range(rows.start[c], rows.start[c + 1]):
+            i = rows.grain[c * ROW_LANES + (s - rows.start[c]) % ROW_LANES]
+            j = rows.j[s]
+            dx = g.x[i] - g.x[j] + rows.shift[s]
+            dy = g.y[i] - g.y[j]
+            if dx * dx + dy * dy < deep2 * rows.rc2[s]:
+                deep = s
+    return deep
 
 
 @helper
