@@ -13,7 +13,7 @@ the absolute times drift. "first kernels" rows drive the frozen kernels of
 scripts/baseline_kernels with the same engine and state. The "stress" row is the base
 scene with ``output.stress = true`` (a stress sample every ``output.stress_stride`` steps).
 
-It also prints the assembly check of the force loop's block passes (packed square roots and
+It also prints the assembly check of the force loop's row pass (packed square roots and
 divisions in the machine code) and what a call of the run loop costs with the kernels'
 structured arguments against the first kernels' positional ones.
 """
