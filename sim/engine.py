@@ -169,7 +169,8 @@ class Engine:
         self._col_pair = np.zeros(n_cols + 1, np.int64)
         self._defer_base = np.zeros(t + 1, np.int64)
         self._split_part = np.zeros(t + 1, np.int64)
-        self._grain_mask = np.zeros(self.state.n if self.parallel else 0, np.uint64)
+        self._grain_touch = np.zeros((t, self.state.n) if self.parallel else (0, 0), np.uint8)
+        self._grain_mask = np.zeros(self.state.n if self.parallel else 0, np.uint8)
         self._bufs = np.zeros((t, buffer_size(self._n_terms, self._n_sums)))
         self._deep_out = np.zeros(t, np.int64)
         if self.parallel:
@@ -292,7 +293,7 @@ class Engine:
         self._row_j, self._row_pair = np.zeros(slots, INDEX), np.zeros(slots, INDEX)
         self._row_shift, self._row_rc2, self._row_frac = (np.zeros(slots) for _ in range(3))
         self._row_law = np.zeros((contact.n_constants(self.law_name), slots))
-        self._row_flip = np.zeros(cap, np.bool_)
+        self._row_flip, self._row_rank = np.zeros(cap, np.bool_), np.zeros(cap, INDEX)
 
     def _grow_defer(self, needed: int) -> None:
         cap = int(needed * 1.5) + 64
@@ -317,8 +318,8 @@ class Engine:
 
     def _rows(self) -> Rows:
         return Rows(self._row_start, self._row_grain, self._row_j, self._row_shift, self._row_rc2,
-                    self._row_frac, self._row_law, self._row_pair, self._row_flip, self._row_load,
-                    self._row_place)
+                    self._row_frac, self._row_law, self._row_pair, self._row_flip, self._row_rank,
+                    self._row_load, self._row_place)
 
     def _cells(self) -> Cells:
         return Cells(self._cell_of, self._cell_start, self._cell_fill, self._cell_items)
@@ -326,7 +327,7 @@ class Engine:
     def _split(self) -> Split | Serial:
         return (Split if self.parallel else Serial)(
                      self._slab_col.size - 1, self._slab_col, self._slab_pair, self._col_pair,
-                     self._split_part, self._grain_mask, self._chunk_flags,
+                     self._split_part, self._grain_touch, self._grain_mask, self._chunk_flags,
                      self._defer if self.parallel else _EMPTY, self._defer_base,
                      self._defer_grain, self._bufs,
                      self._deep_out)

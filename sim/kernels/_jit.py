@@ -8,10 +8,12 @@ shortens the force loop's dependency chain (measured: 14.9 -> 10.5 ns a pair). R
 bit-reproducible for a given machine and build; the value-changing flags (reassociation,
 reciprocal approximations, no-NaN assumptions) stay off.
 
-``simd`` kernels are the contact laws' block passes (`sim.kernels.forces`): loops that read
-grain data through the pair indices and write a private block buffer. LLVM vectorises them
-only if it knows the buffer is not one of the arrays it reads, which it cannot prove for
-arrays passed as arguments; Numba's compiler has a flag for exactly that (``noalias``: every
+The ``simd`` kernel is the force loop's row pass (`sim.kernels.forces`): a loop that reads
+grain data through the row layout and writes a private buffer, the lanes' sums and the
+forces. LLVM vectorises it only if it knows that none of the arrays it writes is one it
+reads, which it cannot prove for arrays passed as arguments (and which holds: the only
+arrays passed twice, the velocities that are also the damping velocities and the empty
+angular arrays of a law without rotation, are only read); Numba's compiler has a flag for exactly that (``noalias``: every
 array pointer argument gets LLVM's noalias attribute) but no decorator option, so it is
 mapped to one here when this Numba has it (checked at import; 0.68.1 has). Without it the
 same code compiles to the scalar loop, with the same results. ``CHUTE_KERNELS_NOALIAS=0``
@@ -77,16 +79,25 @@ FASTMATH = {"contract"}
 
 kernel = functools.partial(numba.njit, cache=True, error_model="numpy", nogil=True,
                            fastmath=FASTMATH)
-# The multi-threaded passes (sim.kernels.parallel): prange loops over fixed blocks.
-parallel_kernel = functools.partial(numba.njit, cache=True, error_model="numpy", nogil=True,
-                                    fastmath=FASTMATH, parallel=True)
+
+
+def parallel_kernel(fn):
+    """The multi-threaded passes (sim.kernels.parallel): prange loops over fixed blocks.
+    Loop fusion is off: consecutive prange loops there run one after the other on purpose
+    (one reads what the one before wrote anywhere in an array), and Numba fuses two loops
+    over the same range when it sees no dependence, which it does not see through a call.
+    (A fresh options dict each time: Numba empties the one it is given.)"""
+    return numba.njit(cache=True, error_model="numpy", nogil=True, fastmath=FASTMATH,
+                      parallel={"fusion": False})(fn)
+
+
 inline = functools.partial(numba.njit, inline="always", error_model="numpy", fastmath=FASTMATH)
 # Large helpers called from kernels are kernels too (not `inline`): Numba links them into
 # the caller's LLVM module, where LLVM may still inline them, while Numba's own IR-level
 # inlining rejects calls with very many arguments.
 helper = kernel
-# A block pass that only reads its arrays and writes its buffer (see the module docstring):
-# a function of its own, so that its arguments carry the noalias attribute.
+# The row pass (see the module docstring): a function of its own, so that its arguments
+# carry the noalias attribute.
 simd = functools.partial(kernel, noalias=True) if NOALIAS else kernel
 # The kicks, without contraction: whether LLVM fuses v + dt/2 (f/m + g) into FMAs there
 # depends on how it versions the loop on its runtime flags, and it versioned the loop with

@@ -124,6 +124,21 @@ SX, SY, ST = range(3)
 
 
 @inline
+def slot(g, rows, s0, q0, qq, r0, lane):
+    """Pair q0 + qq of the row in ``lane`` of the chunk whose slots start at s0 and whose
+    lanes start at r0: its buffer column t, its slot s, the lane's grain i, the partner j,
+    the nearest-image separation r_i - r_j, its square and (R_i + R_j)**2. Unsigned
+    indices: no negative-index test (LLVM would make every load a gather)."""
+    t = np.uint64(qq * ROW_LANES + lane)
+    s = s0 + np.uint64((q0 + qq) * ROW_LANES + lane)
+    i = np.uint64(rows.grain[r0 + np.uint64(lane)])
+    j = rows.j[s]
+    dx = g.x[i] - g.x[j] + rows.shift[s]
+    dy = g.y[i] - g.y[j]
+    return t, s, i, j, dx, dy, dx * dx + dy * dy, rows.rc2[s]
+
+
+@inline
 def frictional_row_terms(law, g, rows, s0, q0, q1, r0, deep2, buf, stride, acc):
     """Pairs q0 <= q < q1 of the rows of the chunk whose slots start at s0 and whose lanes
     start at r0: terms into buf (column (q - q0) ROW_LANES + lane), the lanes' sums and
@@ -134,14 +149,7 @@ def frictional_row_terms(law, g, rows, s0, q0, q1, r0, deep2, buf, stride, acc):
     deep_row = 3 * ROW_LANES
     for qq in range(q1 - q0):
         for lane in range(ROW_LANES):
-            t = np.uint64(qq * ROW_LANES + lane)
-            s = s0 + np.uint64((q0 + qq) * ROW_LANES + lane)
-            i = np.uint64(rows.grain[r0 + np.uint64(lane)])
-            j = rows.j[s]
-            dx = g.x[i] - g.x[j] + rows.shift[s]
-            dy = g.y[i] - g.y[j]
-            r2 = dx * dx + dy * dy
-            rc2 = rows.rc2[s]
+            t, s, i, j, dx, dy, r2, rc2 = slot(g, rows, s0, q0, qq, r0, lane)
             gx, gy, a_i, a_j, f_t = frictional_pair(law, dx, dy, r2, g.vdx[i] - g.vdx[j],
                                                     g.vdy[i] - g.vdy[j], g.wd[i], g.wd[j],
                                                     rows.c[0, s], rows.frac[s])
@@ -186,14 +194,7 @@ def frictionless_row_terms(law, g, rows, s0, q0, q1, r0, deep2, buf, stride, acc
     deep_row = 2 * ROW_LANES
     for qq in range(q1 - q0):
         for lane in range(ROW_LANES):
-            t = np.uint64(qq * ROW_LANES + lane)
-            s = s0 + np.uint64((q0 + qq) * ROW_LANES + lane)
-            i = np.uint64(rows.grain[r0 + np.uint64(lane)])
-            j = rows.j[s]
-            dx = g.x[i] - g.x[j] + rows.shift[s]
-            dy = g.y[i] - g.y[j]
-            r2 = dx * dx + dy * dy
-            rc2 = rows.rc2[s]
+            t, s, i, j, dx, dy, r2, rc2 = slot(g, rows, s0, q0, qq, r0, lane)
             f_over_r = frictionless_pair(law, dx, dy, r2, g.vdx[i] - g.vdx[j],
                                          g.vdy[i] - g.vdy[j], rows.c[0, s])
             on = r2 < rc2

@@ -38,11 +38,12 @@ Pairs = namedtuple("Pairs", ["i", "j", "shift", "rc2", "frac", "c", "count"])
 # (rc2 = 0, partner = the row's own grain). grain: the grain of each lane (chunks x
 # ROW_LANES; lanes past the last mobile grain repeat a grain and hold no pair); j: the
 # partner; shift, rc2, frac, c: the pair's constants seen from the row's grain;
-# pair: the pair's index in the list; load, place: per-grain scratch of the build.
+# pair: the pair's index in the list; flip, rank: per pair, whether it sits in j's row and
+# its place in its row; load, place: per grain, its row's length and first slot.
 # Written by the pair-list build only, after the list. (A structure of its own, not a field of
 # ``Pairs``: Numba's threaded loops take structures of arrays, not structures of structures.)
 Rows = namedtuple("Rows", ["start", "grain", "j", "shift", "rc2", "frac", "c", "pair", "flip",
-                           "load", "place"])
+                           "rank", "load", "place"])
 
 # Cell-list scratch of the build: cell of each grain, counting-sort offsets, grains by cell.
 Cells = namedtuple("Cells", ["of", "start", "fill", "items"])
@@ -51,14 +52,15 @@ Cells = namedtuple("Cells", ["of", "start", "fill", "items"])
 # on it. col: the first cell column of each slab of the pair search (threads + 1); chunk:
 # the first pair of each slab's share of the list (threads + 1); col_pair: the first pair
 # found in each cell column; part: the first row chunk of each thread's share of the force
-# loop (threads + 1); mask: per grain, set where two threads' shares touch the grain (its
+# loop (threads + 1); touch: (threads, grains) scratch, which grains each share touches;
+# mask: per grain, 1 where two threads' shares touch the grain (its
 # forces are added after the threads, in the serial order); chunk_flags: per row chunk,
 # whether it touches such a grain; defer: the terms set aside for them, one slot each in the
 # serial order (n_sums rows of `defer_grain.size`); defer_base: the first slot of each
 # share; defer_grain: the grain of each slot; bufs: one force buffer per thread (`sim.kernels.
 # forces`); deep: each share's deep-overlap answer.
 Split = namedtuple("Split", [
-    "threads", "col", "chunk", "col_pair", "part", "mask", "chunk_flags", "defer",
+    "threads", "col", "chunk", "col_pair", "part", "touch", "mask", "chunk_flags", "defer",
     "defer_base", "defer_grain", "bufs", "deep"])
 # The same fields on one thread (threads = 1, nothing flagged): a type of its own, so that
 # the run loop compiled for it contains none of the threaded passes.

@@ -33,7 +33,7 @@ from sim.kernels.layout import ROW_LANES
 from sim.kernels.forces import PIECE_SLOTS, add_deferred, row_forces
 from sim.kernels.integrate import combine_parts, kick_drift_part
 from sim.kernels.neighbors import search_columns, sort_into_cells
-from sim.kernels.rows import build_rows
+from sim.kernels.rows import fill_rows, order_rows, orient_pairs, pad_rows
 
 
 @helper
@@ -93,25 +93,37 @@ def build_pairs_parallel(law, g, pairs, rows, cells, split, p):
         chunk[t + 1] = dst + count
     n = chunk[threads]
     col_pair[n_cols] = n
-    slots = build_rows(g, pairs, rows, n)
+    # the row layout: its orientation and order on one thread (each pair's place depends on
+    # the pairs before it), the copying and the marking shared out
+    slots = order_rows(g, rows, orient_pairs(g, pairs, rows, n))
     if slots > rows.j.size:  # ask for a list whose layout holds them
         return max(slots, pairs.i.size + 1)
-    classify(g, rows, split)
+    share_chunks(rows, split.part)
+    part, touch, mask, flags = split.part, split.touch, split.mask, split.chunk_flags
+    base = split.defer_base
+    n_grains = g.x.size
+    for t in prange(threads):  # slab t's pairs (anywhere in the layout), share t's padding
+        fill_rows(pairs, rows, chunk[t], chunk[t + 1])
+        pad_rows(g, rows, part[t], part[t + 1])
+    for t in prange(threads):  # (after every slot is written)
+        touch_grains(g, rows, part[t], part[t + 1], touch[t])
+    for t in prange(threads):
+        mark_shared(touch, mask, t * n_grains // threads, (t + 1) * n_grains // threads)
+    for t in prange(threads):  # base[t + 1]: share t's count, for now
+        base[t + 1] = flag_chunks(g, rows, mask, flags, part[t], part[t + 1])
+    base[0] = 0
+    for t in range(threads):
+        base[t + 1] += base[t]
     return n
 
 
 @helper
-def classify(g, rows, split):
-    """Share the row chunks out (split.part: runs of chunks with equal numbers of slots),
-    mark the grains that two threads' chunks touch (split.mask: 1) and the chunks that
-    touch one (split.chunk_flags), and count the terms set aside for them, in the serial
-    order (split.defer_base: the first slot of each share)."""
-    threads = split.threads
-    part, mask, flags = split.part, split.mask, split.chunk_flags
+def share_chunks(rows, part):
+    """Cut the row chunks into part.size - 1 runs holding (nearly) equal numbers of slots:
+    part[t] is the first chunk of thread t's share."""
+    threads = part.size - 1
     chunks = rows.start.size - 1
     slots = rows.start[chunks]
-    n = g.x.size
-    m = g.n_mobile
     c = 0
     part[0] = 0
     for t in range(1, threads):
@@ -119,29 +131,47 @@ def classify(g, rows, split):
             c += 1
         part[t] = c
     part[threads] = chunks
-    for a in range(n):
-        mask[a] = 0
-    for t in range(threads):
-        bit = np.uint64(1) << np.uint64(t)
-        for c in range(part[t], part[t + 1]):
-            for lane in range(c * ROW_LANES, min((c + 1) * ROW_LANES, m)):
-                mask[rows.grain[lane]] |= bit
-            for s in range(rows.start[c], rows.start[c + 1]):
-                mask[rows.j[s]] |= bit
-    for a in range(n):  # touched by two shares or more
-        mask[a] = 1 if mask[a] & (mask[a] - np.uint64(1)) else 0
-    slot = 0
-    for t in range(threads):
-        split.defer_base[t] = slot
-        for c in range(part[t], part[t + 1]):
-            here = 0
-            for s in range(rows.start[c], rows.start[c + 1]):
-                here += mask[rows.j[s]]
-            for lane in range(c * ROW_LANES, min((c + 1) * ROW_LANES, m)):
-                here += mask[rows.grain[lane]]
-            flags[c] = here > 0
-            slot += here
-    split.defer_base[threads] = slot
+
+
+@helper
+def touch_grains(g, rows, c0, c1, touched):
+    """touched[a] = 1 for every grain that chunks c0 <= c < c1 touch (a lane's grain or a
+    partner), 0 for the others."""
+    m = g.n_mobile
+    for a in range(touched.size):
+        touched[a] = 0
+    for c in range(c0, c1):
+        for lane in range(c * ROW_LANES, min((c + 1) * ROW_LANES, m)):
+            touched[rows.grain[lane]] = 1
+        for s in range(rows.start[c], rows.start[c + 1]):
+            touched[rows.j[s]] = 1
+
+
+@helper
+def mark_shared(touch, mask, a0, a1):
+    """mask[a] = 1 for grains a0 <= a < a1 that two threads' shares touch, else 0."""
+    for a in range(a0, a1):
+        k = 0
+        for t in range(touch.shape[0]):
+            k += touch[t, a]
+        mask[a] = 1 if k > 1 else 0
+
+
+@helper
+def flag_chunks(g, rows, mask, flags, c0, c1):
+    """Flag the chunks c0 <= c < c1 that touch a shared grain; returns how many terms they
+    set aside (one a slot whose partner is shared, one a lane whose grain is)."""
+    m = g.n_mobile
+    total = 0
+    for c in range(c0, c1):
+        here = 0
+        for s in range(rows.start[c], rows.start[c + 1]):
+            here += mask[rows.j[s]]
+        for lane in range(c * ROW_LANES, min((c + 1) * ROW_LANES, m)):
+            here += mask[rows.grain[lane]]
+        flags[c] = here > 0
+        total += here
+    return total
 
 
 @parallel_kernel

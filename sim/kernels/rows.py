@@ -51,12 +51,22 @@ def n_chunks(n_mobile: int) -> int:
 def build_rows(g, pairs, rows, n_pairs):
     """Lay out pairs 0 <= k < n_pairs as rows (module docstring); returns the number of
     slots the layout needs, which may exceed the arrays (then nothing past them is stored,
-    and the caller grows them and builds again)."""
-    r = rows
-    n = g.x.size
-    m = g.n_mobile  # the rows: the mobile grains'
-    load, place = r.load, r.place
-    for a in range(n):
+    and the caller grows them and builds again). The threaded build runs the same passes
+    with `fill_rows` and `pad_rows` shared out."""
+    slots = order_rows(g, rows, orient_pairs(g, pairs, rows, n_pairs))
+    if slots <= rows.j.size:
+        fill_rows(pairs, rows, 0, n_pairs)
+        pad_rows(g, rows, 0, rows.start.size - 1)
+    return slots
+
+
+@helper
+def orient_pairs(g, pairs, rows, n_pairs):
+    """Give each pair to a row (rows.flip) and a place in it (rows.rank), in list order;
+    rows.load gets each row's length. Returns n_pairs."""
+    load, flip, rank = rows.load, rows.flip, rows.rank
+    m = g.n_mobile
+    for a in range(g.x.size):
         load[a] = 0
     # each pair to the shorter row so far (no branch on the outcome: a coin toss). The list
     # holds a grain's pairs mostly one after another: grain a's count is held over its run
@@ -70,15 +80,28 @@ def build_rows(g, pairs, rows, n_pairs):
             load[cur] += held
             cur = a
             held = 0
+        la = load[a] + held
         lb = load[b]
-        flip = (lb < load[a] + held) & (b < m)
-        r.flip[k] = flip
-        held += 1 - flip
-        load[b] = lb + flip
+        f = (lb < la) & (b < m)
+        flip[k] = f
+        rank[k] = lb if f else la
+        held += 1 - f
+        load[b] = lb + f
     if n_pairs > 0:
         load[cur] += held
+    return n_pairs
+
+
+@helper
+def order_rows(g, rows, n_pairs):
+    """The lanes (rows.grain: the rows by length within each window, longest first), the
+    chunks' slots (rows.start) and each row's first slot (rows.place) from the rows'
+    lengths; returns the number of slots."""
+    r = rows
+    m = g.n_mobile
+    load, place = r.load, r.place
     count = np.zeros(64, np.int64)
-    for w0 in range(0, m, SORT_WINDOW):  # rows by length within each window: counting sort
+    for w0 in range(0, m, SORT_WINDOW):  # counting sort within each window
         w1 = min(w0 + SORT_WINDOW, m)
         longest = 0
         for a in range(w0, w1):
@@ -99,29 +122,30 @@ def build_rows(g, pairs, rows, n_pairs):
             lane = count[key]
             count[key] = lane + 1
             r.grain[lane] = a
-            place[a] = lane
     for lane in range(m, r.grain.size):  # lanes past the last mobile grain: no pairs
         r.grain[lane] = r.grain[m - 1]
     chunks = r.start.size - 1
     r.start[0] = 0
     for c in range(chunks):  # a chunk's first row is its longest (windows hold whole chunks)
         r.start[c + 1] = r.start[c] + load[r.grain[c * ROW_LANES]] * ROW_LANES
-    slots = r.start[chunks]
-    if slots > r.j.size:
-        return slots
-    for lane in range(m):  # place: now the slot of the next pair of each row
+    for lane in range(m):
         place[r.grain[lane]] = r.start[lane // ROW_LANES] + lane % ROW_LANES
-    for k in range(n_pairs):
+    return r.start[chunks]
+
+
+@helper
+def fill_rows(pairs, rows, k0, k1):
+    """Copy pairs k0 <= k < k1 into their slots (each slot is written by one pair: threads
+    may fill disjoint ranges at once)."""
+    r = rows
+    for k in range(k0, k1):
         a = pairs.i[k]
         b = pairs.j[k]
         flip = r.flip[k]
         row = b if flip else a
-        other = a if flip else b
-        shift = -pairs.shift[k] if flip else pairs.shift[k]
-        s = place[row]
-        place[row] = s + ROW_LANES
-        r.j[s] = other
-        r.shift[s] = shift
+        s = r.place[row] + r.rank[k] * ROW_LANES
+        r.j[s] = a if flip else b
+        r.shift[s] = -pairs.shift[k] if flip else pairs.shift[k]
         r.rc2[s] = pairs.rc2[k]
         # R_row / (R_a + R_b): the contact point's fraction of r from the row's grain (seen
         # from b it is what the law takes as b's lever arm, r - frac r, divided by r)
@@ -129,11 +153,18 @@ def build_rows(g, pairs, rows, n_pairs):
         for q in range(r.c.shape[0]):
             r.c[q, s] = pairs.c[q, k]
         r.pair[s] = k
-    for c in range(chunks):  # the padding: inert slots (never in contact, zero terms)
+
+
+@helper
+def pad_rows(g, rows, c0, c1):
+    """The padding of chunks c0 <= c < c1: inert slots (never in contact, zero terms)."""
+    r = rows
+    m = g.n_mobile
+    for c in range(c0, c1):
         length = (r.start[c + 1] - r.start[c]) // ROW_LANES
         for lane in range(c * ROW_LANES, (c + 1) * ROW_LANES):
             a = r.grain[lane]
-            held = load[a] if lane < m else 0
+            held = r.load[a] if lane < m else 0
             for q in range(held, length):
                 s = r.start[c] + q * ROW_LANES + lane % ROW_LANES
                 r.j[s] = a
@@ -143,4 +174,3 @@ def build_rows(g, pairs, rows, n_pairs):
                 for q2 in range(r.c.shape[0]):
                     r.c[q2, s] = 0.0
                 r.pair[s] = 0
-    return slots

@@ -31,7 +31,8 @@ def rows(pair_cap: int, n: int, n_mobile: int) -> Rows:
     return Rows(np.zeros(chunks + 1, np.int64), np.zeros(chunks * ROW_LANES, np.uint32),
                 np.zeros(slots, np.uint32), np.zeros(slots), np.zeros(slots), np.zeros(slots),
                 np.zeros((N_CONSTANTS, slots)), np.zeros(slots, np.uint32),
-                np.zeros(pair_cap, np.bool_), np.zeros(n, np.int64), np.zeros(n, np.int64))
+                np.zeros(pair_cap, np.bool_), np.zeros(pair_cap, np.uint32), np.zeros(n, np.int64),
+                np.zeros(n, np.int64))
 
 
 def cells(n: int, n_cells: int) -> Cells:
