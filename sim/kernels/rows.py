@@ -37,9 +37,10 @@ SORT_WINDOW = 128
 
 
 def capacity(pair_capacity: int, n_mobile: int) -> int:
-    """Slots to allocate for a pair list of ``pair_capacity`` (the padding measured on the
-    developed flows is 3-25 %; the build asks for more when a layout needs it)."""
-    return 2 * pair_capacity + ROW_LANES * n_chunks(n_mobile)
+    """Slots to allocate for a pair list of ``pair_capacity``, which the engine sizes at 1.5x
+    the pairs it holds: the padding measured on the developed flows is 3-25 %, and the
+    build asks for a larger list when a layout needs more."""
+    return pair_capacity + ROW_LANES * n_chunks(n_mobile)
 
 
 def n_chunks(n_mobile: int) -> int:

@@ -145,3 +145,24 @@ def test_a_layout_larger_than_its_arrays_asks_for_a_larger_list():
                                   for f in ("j", "shift", "rc2", "frac", "c", "pair")})
     asked = build_pairs(law, *args, cramped, ks.cells(n, 999), p, np.zeros(1000, np.int64))
     assert asked > cap and asked >= needed
+
+
+def test_an_engine_whose_layout_outgrows_its_arrays_grows_them_and_gives_the_same_run(
+        monkeypatch):
+    """The layout's arrays are sized from the pair list's; when a build finds them too
+    small the engine grows the list (and with it the layout) and builds again."""
+    from sim.kernels import rows as rows_layout
+
+    want = _flowing()
+    real = rows_layout.capacity
+    calls = []
+
+    def first_too_small(pair_capacity, n_mobile):
+        calls.append(pair_capacity)
+        return 16 if len(calls) == 1 else real(pair_capacity, n_mobile)
+
+    monkeypatch.setattr(rows_layout, "capacity", first_too_small)
+    got = _flowing()
+    assert len(calls) >= 2 and got._rows().j.size > 16  # grown
+    for name in ("x", "y", "vx", "vy", "omega"):
+        np.testing.assert_array_equal(getattr(got.state, name), getattr(want.state, name))
