@@ -40,7 +40,7 @@ PIECE_SLOTS = ROW_PIECE * ROW_LANES
 
 def buffer_size(n_terms: int, n_sums: int) -> int:
     """Doubles of one thread's force buffer: a piece's terms, then the lanes' sums and
-    last deep slots (`row_forces`)."""
+    their least r**2 - deep2 r_c**2 (`row_forces`)."""
     return n_terms * PIECE_SLOTS + (n_sums + 1) * ROW_LANES
 
 

@@ -6,8 +6,9 @@ grains through indexed (gather) loads, and the forces on the pairs' first grains
 one pair at a time. Laid out in rows (`sim.kernels.layout.Rows`), the eight lanes are eight
 different grains, the same for every slot of their chunk: their positions and velocities
 are loaded once a chunk and their force sums stay in vector registers, so a pair costs the
-gathers of its partner only (measured on the developed base flow: the force loop 0.78 of the
-pair-list loop's time at 2,020 grains, 0.63 at 202,000).
+gathers of its partner only (measured on the developed base flow with rotation: the force
+pass 34.7 -> 24.3 us at 2,020 grains; a prototype at 202,000 grains 0.62 of the pair-list
+loop's time).
 
 The padding is what the layout costs: a chunk is as long as its longest row. Two choices
 keep it small (slots a pair, developed base flow: 1.59 with every pair in its first grain's
@@ -21,8 +22,9 @@ row and the rows in grain order; 1.03 with both):
   rows are ordered by length, longest first, so that a chunk holds rows of one length.
 
 Everything here is a function of the pair list and the radii alone, in a fixed order, so the
-layout, and with it the forces, do not depend on the number of threads, and a run restored
-from a checkpoint (which holds the pair list) has the same layout.
+layout, and with it the forces, do not depend on the number of threads (the threaded build
+shares out only the passes whose result does not depend on the split: `fill_rows`,
+`pad_rows`).
 """
 
 import numpy as np
