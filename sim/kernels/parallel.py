@@ -55,9 +55,10 @@ def balance_slabs(cells, grid, col):
 @parallel_kernel
 def build_pairs_parallel(law, g, pairs, rows, cells, split, p):
     """`sim.kernels.neighbors.build_pairs` with the search split into slabs (module
-    docstring), then `classify`. Returns the pair count, or (when a region overflowed) a
-    capacity that fits: more than pairs.i.size. When the deferred pairs do not fit in
-    split.defer, split.defer_base[threads] says how many slots are needed."""
+    docstring), then the row layout and the marking of the grains two threads share.
+    Returns the pair count, or (when a region or the layout overflowed) a pair capacity
+    that fits: more than pairs.i.size. When the set-aside terms do not fit in split.defer,
+    split.defer_base[threads] says how many slots are needed."""
     grid = sort_into_cells(g, cells, p)
     n_cols = grid[0]
     balance_slabs(cells, grid, split.col)
