@@ -26,13 +26,11 @@ PAIR_OVERFLOW the step is left after phase 2; call again with ``resume = True`` 
 buffers are grown: the first step then starts at phase 3 with a rebuild.
 """
 
-import numpy as np
 from numba.extending import overload
 
 from sim.kernels._jit import kernel
 from sim.kernels.borrowed import borrowed
-from sim.kernels import contact
-from sim.kernels.forces import PIECE_SLOTS, row_forces, zero_forces
+from sim.kernels.forces import buffer_parts, deep_pair, row_forces, zero_forces
 from sim.kernels.integrate import kick_drift, store_bands
 from sim.kernels.neighbors import build_pairs, store_reference
 from sim.kernels.layout import Split
@@ -47,12 +45,13 @@ from sim.kernels.status import (DEEP_OVERLAP, DIAG_DEFER_NEEDED, DIAG_GRAIN, DIA
 # ``Serial`` or ``Split``) when the skeleton is compiled: a serial run compiles none of the
 # threaded passes.
 def rebuild(law, g, pairs, rows, cells, split, p):
-    """A new pair list (the threaded build also flags the slabs' shared grains); returns
-    the number of pairs, which may exceed the arrays (overflow)."""
+    """A new pair list and its row layout (the threaded build also marks the grains two
+    threads share); returns the number of pairs, which may exceed the arrays (overflow)."""
 
 
 def forces(law, g, rows, split, deep2):
-    """Add the contact forces (f zeroed by the kick); returns the last deep pair or -1."""
+    """Add the contact forces (f zeroed by the kick); returns a pair closer than the overlap
+    bound (that of the last such slot of the layout) or -1."""
 
 
 def kicks(law, g, p, w, split, finish, start_next, accumulate, do_drift):
@@ -78,11 +77,10 @@ def _forces(law, g, rows, split, deep2):
         return lambda law, g, rows, split, deep2: forces_parallel(law, g, rows, split, deep2)
 
     def serial(law, g, rows, split, deep2):
-        width = contact.n_terms(law) * PIECE_SLOTS
-        deep = row_forces(law, g, rows, 0, rows.start.size - 1, deep2, split.bufs[0, :width],
-                          split.bufs[0, width:], split.chunk_flags, split.mask, split.defer,
-                          split.defer_grain, 0)[0]
-        return np.int64(rows.pair[deep]) if deep >= 0 else -1
+        terms, acc = buffer_parts(law, split.bufs[0])
+        deep = row_forces(law, g, rows, 0, rows.start.size - 1, deep2, terms, acc,
+                          split.chunk_flags, split.mask, split.defer, split.defer_grain, 0)[0]
+        return deep_pair(rows, deep)
     return serial
 
 

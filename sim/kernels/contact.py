@@ -33,8 +33,8 @@ def law_module(law_type):
 
 def row_terms(law, g, rows, s0, q0, q1, r0, deep2, buf, stride, acc):
     """The law over pairs q0 <= q < q1 of the rows of one chunk (slots from s0, lanes from
-    r0): their terms into buf (rows `stride` apart), the lanes' sums and last deep slot
-    into acc."""
+    r0): their terms into buf (rows `stride` apart), the lanes' sums and least
+    r**2 - deep2 r_c**2 into acc."""
 
 
 def j_terms(law, src, t, stride):

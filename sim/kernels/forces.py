@@ -45,6 +45,20 @@ def buffer_size(n_terms: int, n_sums: int) -> int:
 
 
 @inline
+def buffer_parts(law, buf):
+    """A thread's force buffer (`buffer_size`) as `row_forces` takes it: the piece's terms,
+    then the lanes' sums (two arguments, so that the noalias attribute covers each)."""
+    width = contact.n_terms(law) * PIECE_SLOTS
+    return buf[:width], buf[width:]
+
+
+@inline
+def deep_pair(rows, slot):
+    """The pair in ``slot`` of the layout (`row_forces`'s deep answer), or -1 for none."""
+    return np.int64(rows.pair[slot]) if slot >= 0 else -1
+
+
+@inline
 def put_aside(defer, slot, grain, defer_grain, terms):
     """Terms for grain into slot of defer (rows of defer_grain.size); the next slot."""
     cap = defer_grain.size

@@ -24,13 +24,11 @@ change the trajectory, the profiles or the failure reports, and the engine uses 
 skeleton (`sim.kernels.advance`) with these passes.
 """
 
-import numpy as np
 from numba import prange
 
-from sim.kernels import contact
 from sim.kernels._jit import helper, parallel_kernel
 from sim.kernels.layout import ROW_LANES
-from sim.kernels.forces import PIECE_SLOTS, add_deferred, row_forces
+from sim.kernels.forces import add_deferred, buffer_parts, deep_pair, row_forces
 from sim.kernels.integrate import combine_parts, kick_drift_part
 from sim.kernels.neighbors import search_columns, sort_into_cells
 from sim.kernels.rows import fill_rows, order_rows, orient_pairs, pad_rows
@@ -96,7 +94,8 @@ def build_pairs_parallel(law, g, pairs, rows, cells, split, p):
     col_pair[n_cols] = n
     # the row layout: its orientation and order on one thread (each pair's place depends on
     # the pairs before it), the copying and the marking shared out
-    slots = order_rows(g, rows, orient_pairs(g, pairs, rows, n))
+    orient_pairs(g, pairs, rows, n)
+    slots = order_rows(g, rows)
     if slots > rows.j.size:  # ask for a list whose layout holds them
         return max(slots, pairs.i.size + 1)
     share_chunks(rows, split.part)
@@ -181,16 +180,15 @@ def forces_parallel(law, g, rows, split, deep2):
     returns the pair of the last slot closer than sqrt(deep2) r_c, or -1."""
     part, bufs, defer_base, deep_out = split.part, split.bufs, split.defer_base, split.deep
     flags, mask, defer, defer_grain = split.chunk_flags, split.mask, split.defer, split.defer_grain
-    width = contact.n_terms(law) * PIECE_SLOTS
     for t in prange(split.threads):
-        deep_out[t] = row_forces(law, g, rows, part[t], part[t + 1], deep2, bufs[t, :width],
-                                 bufs[t, width:], flags, mask, defer, defer_grain,
-                                 defer_base[t])[0]
+        terms, acc = buffer_parts(law, bufs[t])
+        deep_out[t] = row_forces(law, g, rows, part[t], part[t + 1], deep2, terms, acc, flags,
+                                 mask, defer, defer_grain, defer_base[t])[0]
     add_deferred(law, g, split)
     deep = -1
     for t in range(split.threads):
         deep = max(deep, deep_out[t])
-    return np.int64(rows.pair[deep]) if deep >= 0 else -1
+    return deep_pair(rows, deep)
 
 
 @parallel_kernel

@@ -56,7 +56,8 @@ def build_rows(g, pairs, rows, n_pairs):
     slots the layout needs, which may exceed the arrays (then nothing past them is stored,
     and the caller grows them and builds again). The threaded build runs the same passes
     with `fill_rows` and `pad_rows` shared out."""
-    slots = order_rows(g, rows, orient_pairs(g, pairs, rows, n_pairs))
+    orient_pairs(g, pairs, rows, n_pairs)
+    slots = order_rows(g, rows)
     if slots <= rows.j.size:
         fill_rows(pairs, rows, 0, n_pairs)
         pad_rows(g, rows, 0, rows.start.size - 1)
@@ -66,7 +67,7 @@ def build_rows(g, pairs, rows, n_pairs):
 @helper
 def orient_pairs(g, pairs, rows, n_pairs):
     """Give each pair to a row (rows.flip) and a place in it (rows.rank), in list order;
-    rows.load gets each row's length. Returns n_pairs."""
+    rows.load gets each row's length."""
     load, flip, rank = rows.load, rows.flip, rows.rank
     m = g.n_mobile
     for a in range(g.x.size):
@@ -92,11 +93,10 @@ def orient_pairs(g, pairs, rows, n_pairs):
         load[b] = lb + f
     if n_pairs > 0:
         load[cur] += held
-    return n_pairs
 
 
 @helper
-def order_rows(g, rows, n_pairs):
+def order_rows(g, rows):
     """The lanes (rows.grain: the rows by length within each window, longest first), the
     chunks' slots (rows.start) and each row's first slot (rows.place) from the rows'
     lengths; returns the number of slots."""

@@ -34,7 +34,7 @@ import numpy as np
 
 from sim.kernels import contact
 from sim.kernels._jit import helper, inline
-from sim.kernels.forces import PIECE_SLOTS
+from sim.kernels.forces import PIECE_SLOTS, buffer_parts
 from sim.kernels.layout import ROW_LANES, ROW_PIECE
 
 # Columns of the (n_layers, N_STRESS_SUMS) sums.
@@ -76,7 +76,7 @@ def contact_energy(law, vdx, vdy, wd, i, j, dx, dy, sig2, frac):
 def sample_stress(law, g, rows, p, buf, sums, base_force, dissipation):
     """Add one sample of the layer sums, of the base force and of the power dissipated by
     the contacts (dissipation: normal damping, viscous and Coulomb-limited transverse
-    sliding; `sim.kernels.contact.energy`) (module doc). buf: a block buffer (its contents
+    sliding; `sim.kernels.contact.energy`) (module doc). buf: a thread's force buffer (its contents
     are spent after the force pass)."""
     inv_h, n_layers = p.inv_layer_width, p.n_layers
     half_dt = 0.5 * p.dt
@@ -106,9 +106,7 @@ def sample_stress(law, g, rows, p, buf, sums, base_force, dissipation):
         base_force[0] += fx[b]
         base_force[1] += fy[b]
     r_j, r_shift, r_frac, r_sig2, grain = rows.j, rows.shift, rows.frac, rows.c[0], rows.grain
-    width = contact.n_terms(law) * PIECE_SLOTS
-    terms = buf[:width]
-    acc = buf[width:]
+    terms, acc = buffer_parts(law, buf)
     p_n = p_v = p_c = 0.0
     for c in range(rows.start.size - 1):
         s0 = np.uint64(rows.start[c])
