@@ -115,6 +115,13 @@ class Engine:
         n_bands = int(math.ceil(ch.height / band_h)) + 1 if local else 1
         self._band_range = np.zeros((n_bands, 4))
         n_blocks = n_grain_blocks(self.state.n_mobile)  # sim.kernels.integrate
+        # each grain block's grains in band order, with their reference positions (set with
+        # the bands at each build: integrate.store_bands; not in checkpoints, which hold
+        # what they are made from)
+        m = self.state.n_mobile
+        self._band_grain = np.zeros(m, INDEX)
+        self._band_start = np.zeros((n_blocks, n_bands + 1), np.int64)
+        self._band_x_ref, self._band_y_ref = np.zeros(m), np.zeros(m)
         parts = max(min(int(scene.parallel.threads), MAX_THREADS), 1)
         self._band_parts = np.zeros((parts, n_bands, 4))  # one a thread
         self._block_status = np.zeros((parts, 2), np.int64)
@@ -309,7 +316,8 @@ class Engine:
         return Grains(s.x, s.y, s.vx, s.vy, s.omega if rot else _EMPTY, s.fx, s.fy,
                       s.torque if rot else _EMPTY, self._vdx, self._vdy,
                       self._wd if rot else _EMPTY, s.image_x, self._x_ref, self._y_ref,
-                      self._band_ref, s.radius, s.inv_mass, s.inv_inertia if rot else _EMPTY,
+                      self._band_ref, self._band_grain, self._band_start, self._band_x_ref,
+                      self._band_y_ref, s.radius, s.inv_mass, s.inv_inertia if rot else _EMPTY,
                       s.is_large, self._grain_area, s.n_mobile)
 
     def _pairs(self) -> Pairs:
@@ -561,7 +569,8 @@ class Engine:
     # of the engine and of its state), so a buffer added later is checkpointed too. The
     # pair list is restored as it was, order and capacity included: forces are summed in
     # list order, and a different capacity would change when a rebuild overflows.
-    _CHECKPOINT_SKIP = frozenset({"scene", "rng", "state"})
+    _CHECKPOINT_SKIP = frozenset({"scene", "rng", "state", "_band_grain", "_band_start",
+                                  "_band_x_ref", "_band_y_ref"})
 
     def _checkpoint_parts(self):
         yield "engine.", self
@@ -618,3 +627,5 @@ class Engine:
             prefix, name = key.split(".", 1)
             setattr(objs[prefix + "."], name, value)
         self.rng.bit_generator.state = scalars["rng"]
+        # the band order, from the restored reference positions and bands (as at the build)
+        store_bands(self._grains(), self._inv_band_h, self._band_range.shape[0] - 1)

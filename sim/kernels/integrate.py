@@ -163,9 +163,33 @@ def reset_bands(band_range):
 def store_bands(g, inv_band_h, top_band):
     """Each mobile grain's band of the rebuild criterion (`rebuild_range`), from its height
     at the build: stored with the reference positions, so that the drift reads it instead
-    of computing it each step (measured: the band scatter 4.2 -> 3.1 ns a grain)."""
-    for i in range(g.n_mobile):
+    of computing it each step (measured: the band scatter 4.2 -> 3.1 ns a grain). And each
+    grain block's grains in band order (g.band_grain, g.band_start: (blocks, bands + 1),
+    the first slot of each band of a block), with their reference positions copied in that
+    order: `widen_bands` then keeps a band's ranges in registers over
+    its grains instead of a read-modify-write in memory per grain."""
+    m = g.n_mobile
+    for i in range(m):
         g.band_ref[i] = min(max(int(g.y_ref[i] * inv_band_h), 0), top_band)
+    start = g.band_start
+    n_bands = start.shape[1] - 1
+    slot = np.empty(n_bands, np.int64)
+    for blk in range(start.shape[0]):  # a counting sort of each block by band
+        a0, a1 = blk * GRAIN_BLOCK, min((blk + 1) * GRAIN_BLOCK, m)
+        for b in range(n_bands + 1):
+            start[blk, b] = 0
+        for i in range(a0, a1):
+            start[blk, g.band_ref[i] + 1] += 1
+        start[blk, 0] = a0
+        for b in range(n_bands):
+            start[blk, b + 1] += start[blk, b]
+            slot[b] = start[blk, b]
+        for i in range(a0, a1):
+            t = slot[g.band_ref[i]]
+            slot[g.band_ref[i]] = t + 1
+            g.band_grain[t] = i
+            g.band_x_ref[t] = g.x_ref[i]
+            g.band_y_ref[t] = g.y_ref[i]
 
 
 @helper
@@ -268,17 +292,36 @@ def move(g, a0, a1, p):
 @exact_helper
 def widen_bands(g, a0, a1, p, band_range):
     """Widen each grain's band's displacement ranges with its displacement since the
-    build (after the move)."""
-    x, y, image_x, x_ref, y_ref, band_ref = g.x, g.y, g.image_x, g.x_ref, g.y_ref, g.band_ref
+    build (after the move), for the whole grain blocks a0 <= i < a1 (a1 may end the last,
+    partial one), band by band in each block (`store_bands`): the ranges are held in
+    registers over a band's grains (through memory, each grain's four minima and maxima
+    waited for the stores of the grain before; measured on the base scene: 3.1 -> 1.8 us a
+    step). The same displacements, computed as `drift_careful` does; their minima and
+    maxima are exact in any order."""
+    x, y, image_x, grain = g.x, g.y, g.image_x, g.band_grain
+    x_ref, y_ref = g.band_x_ref, g.band_y_ref
+    start = g.band_start
     period = p.period
-    for i in range(np.uint64(a0), np.uint64(a1)):
-        dx = x[i] + image_x[i] * period - x_ref[i]
-        dy = y[i] - y_ref[i]
-        band = band_ref[i]
-        band_range[band, 0] = min(band_range[band, 0], dx)
-        band_range[band, 1] = max(band_range[band, 1], dx)
-        band_range[band, 2] = min(band_range[band, 2], dy)
-        band_range[band, 3] = max(band_range[band, 3], dy)
+    n_bands = np.uint64(start.shape[1] - 1)
+    one = np.uint64(1)
+    for blk in range(np.uint64(a0 // GRAIN_BLOCK), np.uint64(-(-a1 // GRAIN_BLOCK))):
+        for b in range(np.uint64(0), n_bands):
+            t0, t1 = np.uint64(start[blk, b]), np.uint64(start[blk, b + one])
+            if t0 == t1:
+                continue
+            lo_x, hi_x = band_range[b, 0], band_range[b, 1]
+            lo_y, hi_y = band_range[b, 2], band_range[b, 3]
+            # unsigned indices, as in kick_range (here: 3.1 -> 1.8 us with the bands)
+            for t in range(t0, t1):
+                i = np.uint64(grain[t])
+                dx = x[i] + image_x[i] * period - x_ref[t]
+                dy = y[i] - y_ref[t]
+                lo_x = min(lo_x, dx)
+                hi_x = max(hi_x, dx)
+                lo_y = min(lo_y, dy)
+                hi_y = max(hi_y, dy)
+            band_range[b, 0], band_range[b, 1] = lo_x, hi_x
+            band_range[b, 2], band_range[b, 3] = lo_y, hi_y
 
 
 @exact_helper

@@ -17,11 +17,14 @@ from collections import namedtuple
 # Mobile grains first (indices < n_mobile), then the fixed base disks. vdx, vdy, wd: the
 # velocities the damping forces see (the velocity arrays themselves for "half_step").
 # x_ref, y_ref: positions at the last pair-list build (mobile grains), band_ref: the height
-# band of the rebuild criterion y_ref puts the grain in (`sim.kernels.integrate`); area: pi R**2.
+# band of the rebuild criterion y_ref puts the grain in (`sim.kernels.integrate`);
+# band_grain: each grain block's mobile grains in band order, band_start: (blocks, bands + 1)
+# the first slot of each band in a block, band_x_ref, band_y_ref: the grains' x_ref, y_ref
+# in that order (all set with x_ref, y_ref: store_bands); area: pi R**2.
 Grains = namedtuple("Grains", [
     "x", "y", "vx", "vy", "omega", "fx", "fy", "torque", "vdx", "vdy", "wd", "image_x",
-    "x_ref", "y_ref", "band_ref", "radius", "inv_mass", "inv_inertia", "is_large", "area",
-    "n_mobile"])
+    "x_ref", "y_ref", "band_ref", "band_grain", "band_start", "band_x_ref", "band_y_ref",
+    "radius", "inv_mass", "inv_inertia", "is_large", "area", "n_mobile"])
 
 # (i, j) with i < j; x_i - x_j + shift is the nearest-image separation; rc2 = (R_i + R_j)**2;
 # frac = R_i / (R_i + R_j) (contact point); c: the contact law's own per-pair constants

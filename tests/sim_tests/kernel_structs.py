@@ -15,6 +15,8 @@ def grains(x, y, radius, n_mobile, **given) -> Grains:
     fields = {f: np.zeros(n) for f in Grains._fields if f != "n_mobile"}
     fields["image_x"] = np.zeros(n, np.int64)
     fields["band_ref"] = np.zeros(n, np.int32)
+    fields["band_grain"] = np.zeros(n, np.uint32)
+    fields["band_start"] = np.zeros((1, 2), np.int64)  # one band, empty (no build)
     fields.update(x=x, y=y, radius=radius, n_mobile=n_mobile, **given)
     return Grains(**fields)
 

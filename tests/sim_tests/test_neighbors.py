@@ -41,6 +41,23 @@ def _bands_of_the_build(eng: Engine):
     return np.clip((eng._y_ref * eng._inv_band_h).astype(np.int64), 0, top)
 
 
+def _check_band_order(eng: Engine):
+    """Each grain block's grains in band order (stable), as the plain drift reads them."""
+    from sim.kernels.layout import GRAIN_BLOCK
+
+    m, start = eng.state.n_mobile, eng._band_start
+    assert start.shape[0] == -(-m // GRAIN_BLOCK)
+    for blk in range(start.shape[0]):
+        a0, a1 = blk * GRAIN_BLOCK, min((blk + 1) * GRAIN_BLOCK, m)
+        bands = eng._band_ref[a0:a1]
+        order = a0 + np.argsort(bands, kind="stable")
+        np.testing.assert_array_equal(eng._band_grain[a0:a1], order)
+        np.testing.assert_array_equal(eng._band_x_ref[a0:a1], eng._x_ref[order])
+        np.testing.assert_array_equal(eng._band_y_ref[a0:a1], eng._y_ref[order])
+        counts = np.bincount(bands, minlength=start.shape[1] - 1)
+        np.testing.assert_array_equal(start[blk], a0 + np.concatenate([[0], np.cumsum(counts)]))
+
+
 def test_list_between_rebuilds_holds_every_contact_in_a_sheared_flow():
     """The midrange rebuild criterion never lets a contact go unlisted."""
     eng = Engine(scene_from_dict(small_scene_data(protocol={"beta_deg": 25.0})))
@@ -72,6 +89,7 @@ def test_local_rebuild_criterion_never_misses_a_contact(sections):
         eng.advance(3)
         assert _contacts(eng) <= _engine_pairs(eng)
         np.testing.assert_array_equal(eng._band_ref, _bands_of_the_build(eng))
+        _check_band_order(eng)
     assert eng.rebuilds > rebuilds  # the criterion was exercised, not just the first list
     assert eng.step // eng.scene.neighbor.sort_interval > sorts  # and a re-sort of the grains
     if not eng.scene.chute.base:  # the grains fell below the bands' origin
