@@ -184,6 +184,8 @@ def search_columns(law, col0, col1, out0, out_cap, g, pairs, cells, p, grid, col
     forward cells, instead of five short loops each. The pairs and their order are those
     of visiting the stencil cell by cell; their constants are stored in a pass after the
     search. Measured on the developed 2,020-grain chute at beta = 28: 163 -> 123 us a build.
+    The loops over grains and candidates, and the stores, use unsigned indices: Numba tests
+    a signed index for a negative value on every access (base flow: 88 -> 65 us a search).
     """
     x, y, radius = g.x, g.y, g.radius
     n_mobile, period, skin, small_radius = g.n_mobile, p.period, p.skin, p.small_radius
@@ -196,7 +198,7 @@ def search_columns(law, col0, col1, out0, out_cap, g, pairs, cells, p, grid, col
     if out_cap <= 0:
         out_i, out_j, last = np.empty_like(pairs.i[:1]), np.empty_like(pairs.j[:1]), 0
     n_pairs = out0
-    cand = np.empty(x.size, np.int64)  # a cell's small grains, then its forward cells'
+    cand = np.empty(x.size, cells.items.dtype)  # a cell's small grains, then its forward cells'
     for col in range(col0, col1):
         col_pair[col] = n_pairs
         c_next = col + 1 if col + 1 < n_cols else 0
@@ -207,7 +209,7 @@ def search_columns(law, col0, col1, out0, out_cap, g, pairs, cells, p, grid, col
             if a0 == a1:
                 continue
             n_c = 0
-            for a in range(a0, a1):
+            for a in range(np.uint64(a0), np.uint64(a1)):
                 j = cell_items[a]
                 cand[n_c] = j
                 n_c += radius[j] <= small_radius
@@ -219,12 +221,12 @@ def search_columns(law, col0, col1, out0, out_cap, g, pairs, cells, p, grid, col
                     continue
                 c_o = c_next if nb == 1 or nb == 4 else (c_prev if nb == 2 else col)
                 other = c_o * n_rows + r_o
-                for b in range(cell_start[other], cell_start[other + 1]):
+                for b in range(np.uint64(cell_start[other]), np.uint64(cell_start[other + 1])):
                     j = cell_items[b]
                     cand[n_c] = j
                     n_c += radius[j] <= small_radius
             q = 0  # small grains of the cell seen so far
-            for a in range(a0, a1):
+            for a in range(np.uint64(a0), np.uint64(a1)):
                 i = cell_items[a]
                 xi = x[i]
                 yi = y[i]
@@ -243,15 +245,15 @@ def search_columns(law, col0, col1, out0, out_cap, g, pairs, cells, p, grid, col
                                 if i_base and j >= n_mobile:
                                     continue
                                 n_pairs += _candidate(i, j, xi, yi, ri, x, y, radius, period,
-                                                      out_i, out_j, min(n_pairs, last))
+                                                      out_i, out_j, np.uint64(min(n_pairs, last)))
                     continue
                 q += 1  # small grain: the later small grains of its cell, then the others
-                for b in range(q, n_c):
+                for b in range(np.uint64(q), np.uint64(n_c)):
                     j = cand[b]
                     near = _candidate(i, j, xi, yi, ri, x, y, radius, period, out_i, out_j,
-                                      min(n_pairs, last))
+                                      np.uint64(min(n_pairs, last)))
                     n_pairs += near & ((not i_base) | (j < n_mobile))
-    for k in range(out0, min(n_pairs, cap)):
+    for k in range(np.uint64(out0), np.uint64(min(n_pairs, cap))):
         _store_pair(law, pairs.i[k], pairs.j[k], g, period, k, pairs)
     return n_pairs - out0
 

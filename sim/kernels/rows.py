@@ -141,19 +141,21 @@ def fill_rows(pairs, rows, k0, k1):
     """Copy pairs k0 <= k < k1 into their slots (each slot is written by one pair: threads
     may fill disjoint ranges at once)."""
     r = rows
-    for k in range(k0, k1):
+    lanes = np.uint64(ROW_LANES)
+    # unsigned indices: no negative-index test on each access (37 -> 27 us, base flow)
+    for k in range(np.uint64(k0), np.uint64(k1)):
         a = pairs.i[k]
         b = pairs.j[k]
         flip = r.flip[k]
         row = b if flip else a
-        s = r.place[row] + r.rank[k] * ROW_LANES
+        s = np.uint64(r.place[row]) + np.uint64(r.rank[k]) * lanes
         r.j[s] = a if flip else b
         r.shift[s] = -pairs.shift[k] if flip else pairs.shift[k]
         r.rc2[s] = pairs.rc2[k]
         # R_row / (R_a + R_b): the contact point's fraction of r from the row's grain (seen
         # from b it is what the law takes as b's lever arm, r - frac r, divided by r)
         r.frac[s] = 1.0 - pairs.frac[k] if flip else pairs.frac[k]
-        for q in range(r.c.shape[0]):
+        for q in range(np.uint64(0), np.uint64(r.c.shape[0])):
             r.c[q, s] = pairs.c[q, k]
         r.pair[s] = k
 
