@@ -169,7 +169,8 @@ def frictional_row_terms(law, g, rows, s0, q0, q1, r0, deep2, buf, stride, acc):
 @inline
 def frictional_j_terms(src, t, stride):
     """What slot column t of src adds to the partner's force and torque sums."""
-    return -src[GX * stride + t], -src[GY * stride + t], -src[TJ * stride + t]
+    return (-src[np.uint64(GX * stride) + t], -src[np.uint64(GY * stride) + t],
+            -src[np.uint64(TJ * stride) + t])
 
 
 @inline
@@ -209,7 +210,7 @@ def frictionless_row_terms(law, g, rows, s0, q0, q1, r0, deep2, buf, stride, acc
 
 @inline
 def frictionless_j_terms(src, t, stride):
-    return -src[GX * stride + t], -src[GY * stride + t]
+    return -src[np.uint64(GX * stride) + t], -src[np.uint64(GY * stride) + t]
 
 
 @inline

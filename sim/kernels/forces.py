@@ -89,8 +89,9 @@ def row_forces(law, g, rows, c0, c1, deep2, buf, acc, flags, mask, defer, defer_
         for q0 in range(0, length, ROW_PIECE):
             q1 = min(q0 + ROW_PIECE, length)
             contact.row_terms(law, g, rows, s0, q0, q1, r0, deep2, buf, PIECE_SLOTS, acc)
-            for t in range((q1 - q0) * ROW_LANES):
-                j = rows.j[s0 + np.uint64(q0 * ROW_LANES + t)]
+            piece0 = s0 + np.uint64(q0 * ROW_LANES)
+            for t in range(np.uint64(0), np.uint64((q1 - q0) * ROW_LANES)):  # (unsigned)
+                j = rows.j[piece0 + t]
                 terms = contact.j_terms(law, buf, t, PIECE_SLOTS)
                 if shared and mask[j]:
                     slot = put_aside(defer, slot, j, defer_grain, terms)
