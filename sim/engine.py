@@ -569,6 +569,11 @@ class Engine:
     # of the engine and of its state), so a buffer added later is checkpointed too. The
     # pair list is restored as it was, order and capacity included: forces are summed in
     # list order, and a different capacity would change when a rebuild overflows.
+    # the arrays _grow_pairs and _grow_defer replace by larger ones as a run needs
+    _GROWN_BUFFERS = frozenset({
+        "_pair_i", "_pair_j", "_pair_shift", "_pair_rc2", "_pair_frac", "_pair_law", "_row_j",
+        "_row_pair", "_row_shift", "_row_rc2", "_row_frac", "_row_law", "_row_flip",
+        "_row_rank", "_defer_grain", "_defer"})
     _CHECKPOINT_SKIP = frozenset({"scene", "rng", "state", "_band_grain", "_band_start",
                                   "_band_x_ref", "_band_y_ref"})
 
@@ -609,6 +614,13 @@ class Engine:
         for key, value in arrays.items():
             if key in have_arrays and value.dtype != have_arrays[key].dtype:
                 problems.append(f"{key} has dtype {value.dtype}, expected {have_arrays[key].dtype}")
+            # only the buffers the engine grows may come in another size: any other array
+            # is sized by the scene (cells by the skin, per-grain arrays by the grains), and
+            # one of another size would let the kernels write past it
+            elif (key in have_arrays and value.shape != have_arrays[key].shape
+                  and key.split(".", 1)[1] not in self._GROWN_BUFFERS):
+                problems.append(f"{key} has shape {value.shape}, expected "
+                                f"{have_arrays[key].shape}")
         if problems:
             raise ValueError("the checkpoint does not fit this engine (another scene or "
                              "software version?): it " + "; ".join(problems))

@@ -107,6 +107,29 @@ def test_a_checkpoint_of_another_scene_does_not_fit():
         Engine(_scene()).restore_state(arrays, scalars)
 
 
+def test_a_checkpoint_of_another_skin_is_refused_not_written_past():
+    """Another skin sizes the neighbour cells differently: restoring its arrays would let
+    the pair search write past them (it corrupted the heap before the shapes were checked)."""
+    arrays, scalars = Engine(_scene(neighbor={"skin": 0.2})).checkpoint_state()
+    with pytest.raises(ValueError, match=r"engine._cell_start has shape"):
+        Engine(_scene()).restore_state(arrays, scalars)
+
+
+def test_a_checkpoint_with_grown_pair_buffers_restores():
+    """The pair list's buffers may have grown in the engine that wrote the checkpoint."""
+    eng = Engine(_scene())
+    eng.advance(50)
+    eng._grow_pairs(3 * eng._pair_i.size)
+    eng._rebuild()
+    arrays, scalars = eng.checkpoint_state()
+    fresh = Engine(_scene())
+    fresh.restore_state(arrays, scalars)
+    assert fresh._pair_i.size == eng._pair_i.size
+    eng.advance(30)
+    fresh.advance(30)
+    assert np.array_equal(eng.state.x, fresh.state.x)
+
+
 # --- resuming a stopped run --------------------------------------------------------------
 
 
