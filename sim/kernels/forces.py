@@ -58,17 +58,6 @@ def deep_pair(rows, slot):
     return np.int64(rows.pair[slot]) if slot >= 0 else -1
 
 
-@inline
-def put_aside(defer, slot, grain, defer_grain, terms):
-    """Terms for grain into slot of defer (rows of defer_grain.size); the next slot."""
-    cap = defer_grain.size
-    if slot < cap:  # (the build counted the slots; the caller grew defer to fit)
-        defer_grain[slot] = grain
-        for q in range(len(terms)):
-            defer[q * cap + slot] = terms[q]
-    return slot + 1
-
-
 @simd
 def row_forces(law, g, rows, c0, c1, deep2, buf, acc, flags, mask, defer, defer_grain, slot):
     """Add the forces of chunks c0 <= c < c1 of the row layout (terms of grains marked in
@@ -77,6 +66,13 @@ def row_forces(law, g, rows, c0, c1, deep2, buf, acc, flags, mask, defer, defer_
     m = g.n_mobile
     n_sums = contact.n_sums(law)
     deep_row = n_sums * ROW_LANES
+    # A term for a grain marked in ``mask`` goes to slot ``slot`` of defer (rows of cap; the
+    # build counted the slots and the caller grew defer to fit). Written out at both places,
+    # not as an inlined helper: Numba gave such a helper's array arguments two reference-
+    # count calls each, with a vzeroupper and the vector constants reloaded after them, per
+    # term (2,020 grains on two threads: one thread's half of the chunks took 18 of the 26
+    # us all of them take on one thread).
+    cap = defer_grain.size
     for lane in range(ROW_LANES):
         acc[deep_row + lane] = 0.0
     for c in range(c0, c1):
@@ -93,15 +89,23 @@ def row_forces(law, g, rows, c0, c1, deep2, buf, acc, flags, mask, defer, defer_
             for t in range(np.uint64(0), np.uint64((q1 - q0) * ROW_LANES)):  # (unsigned)
                 j = rows.j[piece0 + t]
                 terms = contact.j_terms(law, buf, t, PIECE_SLOTS)
-                if shared and mask[j]:
-                    slot = put_aside(defer, slot, j, defer_grain, terms)
+                if shared and mask[j]:  # set aside (see above)
+                    if slot < cap:
+                        defer_grain[slot] = j
+                        for q in range(len(terms)):
+                            defer[q * cap + slot] = terms[q]
+                    slot += 1
                 else:
                     contact.add(law, g, j, terms)
         for lane in range(min(ROW_LANES, m - c * ROW_LANES)):
             a = rows.grain[r0 + np.uint64(lane)]
             sums = contact.lane_sums(law, acc, lane)
             if shared and mask[a]:
-                slot = put_aside(defer, slot, a, defer_grain, sums)
+                if slot < cap:
+                    defer_grain[slot] = a
+                    for q in range(len(sums)):
+                        defer[q * cap + slot] = sums[q]
+                slot += 1
             else:
                 contact.add(law, g, a, sums)
     closest = 0.0
