@@ -33,9 +33,14 @@ import numpy as np
 from sim.kernels import contact
 from sim.kernels._jit import helper, inline, simd
 from sim.kernels.layout import ROW_LANES, ROW_PIECE
+from sim.kernels.prefetch import prefetch
 
 # Columns of the force buffer: the slots of one piece of a chunk.
 PIECE_SLOTS = ROW_PIECE * ROW_LANES
+# How far ahead the row pass prefetches the grain arrays: 256 grains, two windows of the
+# layout's ordering (`sim.kernels.rows.SORT_WINDOW`), within which a chunk's lanes may be any
+# of the window's grains.
+PREFETCH_CHUNKS = 32
 
 
 def buffer_size(n_terms: int, n_sums: int) -> int:
@@ -80,6 +85,17 @@ def row_forces(law, g, rows, c0, c1, deep2, buf, acc, flags, mask, defer, defer_
         length = (rows.start[c + 1] - rows.start[c]) // ROW_LANES
         r0 = np.uint64(c * ROW_LANES)
         shared = flags[c] != 0
+        # the grains of the chunks PREFETCH_CHUNKS on (`sim.kernels.prefetch`)
+        ahead = np.uint64(min((c + PREFETCH_CHUNKS) * ROW_LANES, m - 1))
+        prefetch(g.x, ahead)
+        prefetch(g.y, ahead)
+        prefetch(g.vdx, ahead)
+        prefetch(g.vdy, ahead)
+        prefetch(g.fx, ahead)
+        prefetch(g.fy, ahead)
+        if contact.rotates(law):
+            prefetch(g.wd, ahead)
+            prefetch(g.torque, ahead)
         for q in range(n_sums * ROW_LANES):
             acc[q] = 0.0
         for q0 in range(0, length, ROW_PIECE):

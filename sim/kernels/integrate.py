@@ -42,6 +42,13 @@ LAYER_VX, LAYER_OMEGA, LAYER_COUNT, LAYER_LARGE, LAYER_AREA = 0, 1, 2, 3, 4
 N_LAYER_SUMS = 5
 
 
+# Grain blocks a part kicks and drifts at a time (`kick_drift_part`): 4,096 grains, whose
+# arrays (~0.5 MB) stay in the L2 cache from the kick to the drift. On a long chute the
+# passes over the whole part each streamed every array from memory (1,010,000 grains:
+# the kicks, the drift checks, the move and the band ranges are ~0.4 GB a step).
+SWEEP_BLOCKS = 8
+
+
 def n_grain_blocks(n_mobile: int) -> int:
     return max(-(-n_mobile // GRAIN_BLOCK), 1)
 
@@ -374,29 +381,36 @@ def drift_careful(g, a0, a1, p, band_range):
 def kick_drift_part(law, g, p, w, part, n_parts, finish, start_next, accumulate, do_drift):
     """Part ``part`` of ``n_parts`` (a run of whole grain blocks): the kicks (and profile
     sums), then (do_drift) the drift, with its displacement ranges in w.band_parts[part] and
-    its status and first bad grain in w.block_status[part]."""
+    its status and first bad grain in w.block_status[part]. A long part goes SWEEP_BLOCKS
+    blocks at a time, each kicked then drifted while its arrays are in the cache (each
+    grain's kick and drift read only its own data, so the order is free)."""
     n_blocks = w.layer_sums.shape[0]
     b0, b1 = part * n_blocks // n_parts, (part + 1) * n_blocks // n_parts
-    a0, a1 = b0 * GRAIN_BLOCK, min(b1 * GRAIN_BLOCK, g.n_mobile)
-    if finish and start_next and not accumulate:
-        # The steps between profile samples (all but one in ``output.profile_stride``): no
-        # sums, so no blocks, and one loop with no branch, which LLVM vectorises; the same
-        # arithmetic as kick_range, so the same bits. (Measured on the base scene: the kicks
-        # of a step 2.2 -> 1.6 us without the two calls a block, each of which passes the
-        # structures' every array field.)
-        if p.predict:
-            both_kicks_predicted(law, g, a0, a1, p)
-        else:
-            both_kicks(law, g, a0, a1, p)
-    else:
-        for b in range(b0, b1):
-            kick_range(law, g, b * GRAIN_BLOCK, min((b + 1) * GRAIN_BLOCK, a1), p, finish,
-                       start_next, accumulate, w.layer_sums[b])
     status, bad = OK, -1
+    bands = w.band_parts[part]
     if do_drift:
-        bands = w.band_parts[part]
         reset_bands(bands)
-        status, bad = drift_range(g, a0, a1, p, bands)
+    for c0 in range(b0, b1, SWEEP_BLOCKS):
+        c1 = min(c0 + SWEEP_BLOCKS, b1)
+        a0, a1 = c0 * GRAIN_BLOCK, min(c1 * GRAIN_BLOCK, g.n_mobile)
+        if finish and start_next and not accumulate:
+            # The steps between profile samples (all but one in ``output.profile_stride``):
+            # no sums, so no blocks, and one loop with no branch, which LLVM vectorises; the
+            # same arithmetic as kick_range, so the same bits. (Measured on the base scene:
+            # the kicks of a step 2.2 -> 1.6 us without the two calls a block, each of which
+            # passes the structures' every array field.)
+            if p.predict:
+                both_kicks_predicted(law, g, a0, a1, p)
+            else:
+                both_kicks(law, g, a0, a1, p)
+        else:
+            for b in range(c0, c1):
+                kick_range(law, g, b * GRAIN_BLOCK, min((b + 1) * GRAIN_BLOCK, a1), p, finish,
+                           start_next, accumulate, w.layer_sums[b])
+        if do_drift:
+            sweep_status, sweep_bad = drift_range(g, a0, a1, p, bands)
+            if status == OK and sweep_status != OK:  # the first bad grain in index order
+                status, bad = sweep_status, sweep_bad
     w.block_status[part, 0] = status
     w.block_status[part, 1] = bad
 

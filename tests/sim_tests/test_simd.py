@@ -64,6 +64,31 @@ def test_row_pass_is_vectorised(rotation):
 
 
 @pytest.mark.parametrize("rotation", [True, False], ids=["frictional", "frictionless"])
+def test_row_pass_prefetches_the_grains_ahead(rotation):
+    """Prefetch instructions for the grain arrays are in the row pass's machine code (the
+    partners are read through indices, which the hardware prefetchers do not follow)."""
+    eng = _engine(rotation)
+    asm = _jit.fresh_asm(row_forces, *_row_args(eng))
+    assert len(re.findall(r"\bprefetch\w*\s", asm)) >= (8 if rotation else 6)
+
+
+def test_prefetch_changes_no_value():
+    from sim.kernels.prefetch import prefetch
+
+    @njit
+    def touched(a):
+        total = 0.0
+        for i in range(a.size):
+            prefetch(a, min(i + 64, a.size - 1))
+            total += a[i]
+        return total
+
+    a = np.arange(1000.0)
+    before = a.copy()
+    assert touched(a) == a.sum() and np.array_equal(a, before)
+
+
+@pytest.mark.parametrize("rotation", [True, False], ids=["frictional", "frictionless"])
 def test_row_pass_compiled_scalar_gives_the_same_forces(rotation):
     """The fallback (the same source without noalias) and the vectorised pass agree bit for
     bit: the vector lanes do the scalar arithmetic, rounding included."""
