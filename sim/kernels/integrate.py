@@ -3,11 +3,12 @@
 Only the mobile grains (indices < n_mobile) are integrated; base disks never move. Between
 two force evaluations a grain needs the closing half kick of step k, its contribution to
 the layer profiles (full-step velocity), the opening half kick of step k+1, then the drift.
-The kicks, the profile sums and the damping velocities (below) are one loop (`kick_range`),
-the drift a second (`drift_range`), kept separate because its rare branches (wall, checks)
-slow a fused loop down by an order of magnitude (measured: 55 ns against 4 ns a grain). One
-thread runs them over all grains; threads each over a run of whole blocks of GRAIN_BLOCK
-grains (`sim.kernels.layout`). The profile sums are kept per block whoever runs it, and
+The kicks and the damping velocities (below) are vectorised loops (`both_kicks` between
+profile samples; `closing_kick`, `add_to_layers`, `opening_kick` at a sample), the drift
+another (`drift_range`), kept separate because its rare branches (wall, checks) slow a fused
+loop down by an order of magnitude (measured: 55 ns against 4 ns a grain). One thread runs
+them over all grains, threads each over a run of whole blocks of GRAIN_BLOCK grains
+(`sim.kernels.layout`), SWEEP_BLOCKS blocks at a time. The profile sums are kept per block whoever runs it, and
 the displacement ranges per run (their minima and maxima are exact in any order), so the
 result does not depend on the threads. Grain indices are unsigned in these loops: the
 negative-index test on every access cost 60 % of them (kick and drift, 2,020 grains: 24 ->
@@ -62,34 +63,83 @@ def accelerations(law, fx, fy, torque, inv_mass, inv_inertia, i, half_dt, gx, gy
     return ax, ay, aw
 
 
-@exact_helper
-def kick_range(law, g, a0, a1, p, finish, start_next, accumulate, sums):
-    """finish: closing half kick; accumulate: add full-step values to the layer sums;
-    start_next: opening half kick of the next step (same f, so the same increment), the
-    velocity the next force evaluation damps with, vd (with ``p.predict`` the estimate
-    v(t + dt) = v(t + dt/2) + dt/2 a(t); without, vd is v itself: the engine passes the
-    velocity arrays as vd), and f zeroed for that evaluation (the base disks' entries are
-    zeroed by the caller). Grains a0 <= i < a1, one grain block: its profile sums. (The
-    steps between profile samples take `both_kicks` instead: `kick_drift_part`.)"""
+# A step with a profile sample (and the first and last step of a call) kicks in three
+# passes: the closing half kick, the profile sums (from the full-step velocities), the
+# opening half kick. The kicks are loops with no branch, which LLVM vectorises; one loop
+# doing all three per grain (with the runtime flags as branches) stayed scalar (measured
+# on the base scene: a sampled step's kicks 7.5 -> 5 us). Each grain sees the same operations
+# in the same order either way, so the same bits.
+@exact_simd
+def closing_kick(law, g, a0, a1, p):
+    """v += dt/2 (f/m + g), omega += dt/2 tau/I for grains a0 <= i < a1."""
     rotates = contact.rotates(law)
-    half_dt = 0.5 * p.dt
-    gx, gy, predict = p.gx, p.gy, p.predict
-    inv_layer_width, n_layers = p.inv_layer_width, p.n_layers
-    # every array bound once, before the loop (a field read inside it costs a reference
-    # count update per grain)
-    vx, vy, omega, y, fx, fy, torque = g.vx, g.vy, g.omega, g.y, g.fx, g.fy, g.torque
-    inv_mass, inv_inertia, is_large, area = g.inv_mass, g.inv_inertia, g.is_large, g.area
-    vdx, vdy, wd = g.vdx, g.vdy, g.wd
-    # unsigned indices: no negative-index test on each access (worth 60 % of this loop)
+    half_dt, gx, gy = 0.5 * p.dt, p.gx, p.gy
+    vx, vy, omega, fx, fy, torque = g.vx, g.vy, g.omega, g.fx, g.fy, g.torque
+    inv_mass, inv_inertia = g.inv_mass, g.inv_inertia
+    # unsigned indices: no negative-index test on each access (worth 60 % of these loops)
     for i in range(np.uint64(a0), np.uint64(a1)):
         ax, ay, aw = accelerations(law, fx, fy, torque, inv_mass, inv_inertia, i, half_dt,
                                    gx, gy)
-        if finish:
-            vx[i] += ax
-            vy[i] += ay
-            if rotates:
-                omega[i] += aw
-        if accumulate and y[i] >= 0.0:
+        vx[i] = vx[i] + ax
+        vy[i] = vy[i] + ay
+        if rotates:
+            omega[i] = omega[i] + aw
+
+
+@exact_simd
+def opening_kick(law, g, a0, a1, p):
+    """The opening half kick of the next step (the same f, so the same increment), and f
+    zeroed for the next evaluation (the base disks' entries are zeroed by the caller).
+    Without ``p.predict`` the damping velocity vd IS v (the engine passes the velocity
+    arrays as vd), so it is not touched: that keeps the noalias attribute true."""
+    rotates = contact.rotates(law)
+    half_dt, gx, gy = 0.5 * p.dt, p.gx, p.gy
+    vx, vy, omega, fx, fy, torque = g.vx, g.vy, g.omega, g.fx, g.fy, g.torque
+    inv_mass, inv_inertia = g.inv_mass, g.inv_inertia
+    for i in range(np.uint64(a0), np.uint64(a1)):
+        ax, ay, aw = accelerations(law, fx, fy, torque, inv_mass, inv_inertia, i, half_dt,
+                                   gx, gy)
+        vx[i] = vx[i] + ax
+        vy[i] = vy[i] + ay
+        fx[i] = 0.0
+        fy[i] = 0.0
+        if rotates:
+            omega[i] = omega[i] + aw
+            torque[i] = 0.0
+
+
+@exact_simd
+def opening_kick_predicted(law, g, a0, a1, p):
+    """`opening_kick`, and the damping velocities vd = v(t + dt/2) + dt/2 a(t) for the
+    prediction (``protocol.damping_velocity = "predicted"``)."""
+    rotates = contact.rotates(law)
+    half_dt, gx, gy = 0.5 * p.dt, p.gx, p.gy
+    vx, vy, omega, fx, fy, torque = g.vx, g.vy, g.omega, g.fx, g.fy, g.torque
+    inv_mass, inv_inertia, vdx, vdy, wd = g.inv_mass, g.inv_inertia, g.vdx, g.vdy, g.wd
+    for i in range(np.uint64(a0), np.uint64(a1)):
+        ax, ay, aw = accelerations(law, fx, fy, torque, inv_mass, inv_inertia, i, half_dt,
+                                   gx, gy)
+        vx[i] = vx[i] + ax
+        vy[i] = vy[i] + ay
+        vdx[i] = vx[i] + ax
+        vdy[i] = vy[i] + ay
+        fx[i] = 0.0
+        fy[i] = 0.0
+        if rotates:
+            omega[i] = omega[i] + aw
+            wd[i] = omega[i] + aw
+            torque[i] = 0.0
+
+
+@exact_helper
+def add_to_layers(law, g, a0, a1, p, sums):
+    """Add grains a0 <= i < a1 (one grain block) to its layer sums (``sums``: its layers'
+    rows of N_LAYER_SUMS), from their current, full-step velocities."""
+    rotates = contact.rotates(law)
+    inv_layer_width, n_layers = p.inv_layer_width, p.n_layers
+    vx, omega, y, is_large, area = g.vx, g.omega, g.y, g.is_large, g.area
+    for i in range(np.uint64(a0), np.uint64(a1)):
+        if y[i] >= 0.0:
             layer = int(y[i] * inv_layer_width)  # y >= 0: truncation is floor
             if layer < n_layers:  # one row of 5 sums a layer: one cache line to update
                 sums[layer, LAYER_VX] += vx[i]
@@ -98,20 +148,6 @@ def kick_range(law, g, a0, a1, p, finish, start_next, accumulate, sums):
                 sums[layer, LAYER_COUNT] += 1.0
                 sums[layer, LAYER_LARGE] += is_large[i]
                 sums[layer, LAYER_AREA] += area[i]
-        if start_next:
-            vx[i] += ax
-            vy[i] += ay
-            if rotates:
-                omega[i] += aw
-            if predict:  # otherwise vdx, vdy, wd ARE vx, vy, omega (the same arrays)
-                vdx[i] = vx[i] + ax
-                vdy[i] = vy[i] + ay
-                if rotates:
-                    wd[i] = omega[i] + aw
-            fx[i] = 0.0  # f is spent: zero it for the next evaluation (saves a pass)
-            fy[i] = 0.0
-            if rotates:
-                torque[i] = 0.0
 
 
 # The closing and the opening half kick of a step with no profile sample, in one loop with
@@ -318,7 +354,7 @@ def widen_bands(g, a0, a1, p, band_range):
                 continue
             lo_x, hi_x = band_range[b, 0], band_range[b, 1]
             lo_y, hi_y = band_range[b, 2], band_range[b, 3]
-            # unsigned indices, as in kick_range (here: 3.1 -> 1.8 us with the bands)
+            # unsigned indices, as in the kicks (here: 3.1 -> 1.8 us with the bands)
             for t in range(t0, t1):
                 i = np.uint64(grain[t])
                 dx = x[i] + image_x[i] * period - x_ref[t]
@@ -340,7 +376,7 @@ def drift_careful(g, a0, a1, p, band_range):
     max_step_fraction, predict = p.max_step_fraction, p.predict
     status = OK
     bad = -1
-    for i in range(np.uint64(a0), np.uint64(a1)):  # unsigned, as in kick_range
+    for i in range(np.uint64(a0), np.uint64(a1)):  # unsigned, as in the kicks
         sx = dt * vx[i]
         sy = dt * vy[i]
         xi = x[i] + sx
@@ -395,18 +431,25 @@ def kick_drift_part(law, g, p, w, part, n_parts, finish, start_next, accumulate,
         a0, a1 = c0 * GRAIN_BLOCK, min(c1 * GRAIN_BLOCK, g.n_mobile)
         if finish and start_next and not accumulate:
             # The steps between profile samples (all but one in ``output.profile_stride``):
-            # no sums, so no blocks, and one loop with no branch, which LLVM vectorises; the
-            # same arithmetic as kick_range, so the same bits. (Measured on the base scene:
-            # the kicks of a step 2.2 -> 1.6 us without the two calls a block, each of which
-            # passes the structures' every array field.)
+            # both kicks in one loop; the same arithmetic as the three passes, so the same
+            # bits. (Measured on the base scene: the kicks of a step 2.2 -> 1.6 us without
+            # the two calls a block, each of which passes the structures' every array field.)
             if p.predict:
                 both_kicks_predicted(law, g, a0, a1, p)
             else:
                 both_kicks(law, g, a0, a1, p)
         else:
-            for b in range(c0, c1):
-                kick_range(law, g, b * GRAIN_BLOCK, min((b + 1) * GRAIN_BLOCK, a1), p, finish,
-                           start_next, accumulate, w.layer_sums[b])
+            if finish:
+                closing_kick(law, g, a0, a1, p)
+            if accumulate:  # each block into its own sums, whoever runs it
+                for b in range(c0, c1):
+                    add_to_layers(law, g, b * GRAIN_BLOCK, min((b + 1) * GRAIN_BLOCK, a1), p,
+                                  w.layer_sums[b])
+            if start_next:
+                if p.predict:
+                    opening_kick_predicted(law, g, a0, a1, p)
+                else:
+                    opening_kick(law, g, a0, a1, p)
         if do_drift:
             sweep_status, sweep_bad = drift_range(g, a0, a1, p, bands)
             if status == OK and sweep_status != OK:  # the first bad grain in index order

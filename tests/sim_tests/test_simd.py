@@ -112,8 +112,9 @@ def test_chunk_boundaries_between_calls_change_nothing(rotation):
                                    {"contact": {"rotation": False}}],
                          ids=["half_step", "predicted", "frictionless"])
 def test_kicks_between_profile_samples_give_the_same_trajectory(extra):
-    """Steps without a profile sample kick in their own vectorised loop (`both_kicks`); with
-    a sample every step the general loop does every kick. Same arithmetic: same bits."""
+    """Steps without a profile sample kick in one vectorised loop (`both_kicks`); with a
+    sample every step, every step kicks in three passes (closing kick, layer sums, opening
+    kick). Same arithmetic: same bits."""
     def final(stride):
         data = small_scene_data(**extra) if extra else small_scene_data()
         data.setdefault("output", {})["profile_stride"] = stride
@@ -128,8 +129,9 @@ def test_kicks_between_profile_samples_give_the_same_trajectory(extra):
 
 
 @pytest.mark.skipif(not _jit.NOALIAS, reason="this Numba has no noalias flag: scalar fallback")
-@pytest.mark.parametrize("kick", ["both_kicks", "both_kicks_predicted"])
-def test_kicks_without_a_profile_sample_are_vectorised(kick):
+@pytest.mark.parametrize("kick", ["both_kicks", "both_kicks_predicted", "closing_kick",
+                                  "opening_kick", "opening_kick_predicted"])
+def test_the_kicks_are_vectorised(kick):
     from sim.kernels import integrate
 
     eng = _engine(True)
