@@ -574,8 +574,25 @@ class Engine:
         "_pair_i", "_pair_j", "_pair_shift", "_pair_rc2", "_pair_frac", "_pair_law", "_row_j",
         "_row_pair", "_row_shift", "_row_rc2", "_row_frac", "_row_law", "_row_flip",
         "_row_rank", "_defer_grain", "_defer"})
+    # scratch of the pair-list build: their sizes follow the grid the grains' radii give
+    # (an engine made from another run's state may size them otherwise), and the build
+    # adapts to any size that holds the grid's columns; a restore makes sure they do
+    _BUILD_SCRATCH = frozenset({"_cell_start", "_cell_fill", "_col_pair"})
     _CHECKPOINT_SKIP = frozenset({"scene", "rng", "state", "_band_grain", "_band_start",
                                   "_band_x_ref", "_band_y_ref"})
+
+    def _fit_build_scratch(self) -> None:
+        """Cell and column scratch at least as large as this engine's grid needs (restored
+        arrays of a coarser grid would let the pair search write past them)."""
+        ch = self.scene.chute
+        n_cols = int(round(ch.length / cell_width(ch.length, self.scene.neighbor.skin,
+                                                  self.small_radius)))
+        if self._col_pair.size < n_cols + 1:
+            self._col_pair = np.zeros(n_cols + 1, np.int64)
+        cells = max(64, 2 * self.state.n // n_cols + 8) * n_cols + 1
+        if self._cell_start.size < cells:
+            self._cell_start = np.zeros(cells, np.int64)
+            self._cell_fill = np.zeros(cells, np.int64)
 
     def _checkpoint_parts(self):
         yield "engine.", self
@@ -618,7 +635,7 @@ class Engine:
             # is sized by the scene (cells by the skin, per-grain arrays by the grains), and
             # one of another size would let the kernels write past it
             elif (key in have_arrays and value.shape != have_arrays[key].shape
-                  and key.split(".", 1)[1] not in self._GROWN_BUFFERS):
+                  and key.split(".", 1)[1] not in self._GROWN_BUFFERS | self._BUILD_SCRATCH):
                 problems.append(f"{key} has shape {value.shape}, expected "
                                 f"{have_arrays[key].shape}")
         if problems:
@@ -639,5 +656,6 @@ class Engine:
             prefix, name = key.split(".", 1)
             setattr(objs[prefix + "."], name, value)
         self.rng.bit_generator.state = scalars["rng"]
+        self._fit_build_scratch()
         # the band order, from the restored reference positions and bands (as at the build)
         store_bands(self._grains(), self._inv_band_h, self._band_range.shape[0] - 1)

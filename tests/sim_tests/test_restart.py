@@ -107,11 +107,36 @@ def test_a_checkpoint_of_another_scene_does_not_fit():
         Engine(_scene()).restore_state(arrays, scalars)
 
 
-def test_a_checkpoint_of_another_skin_is_refused_not_written_past():
-    """Another skin sizes the neighbour cells differently: restoring its arrays would let
-    the pair search write past them (it corrupted the heap before the shapes were checked)."""
+def test_a_checkpoint_of_another_size_is_refused_not_written_past():
+    """An array of another size than the engine's (here: the grains' arrays of a scene with
+    more grains) is refused: taking it would let the kernels write past it."""
+    arrays, scalars = Engine(_scene(grains={"n_small": 250})).checkpoint_state()
+    with pytest.raises(ValueError, match=r"state.x has shape"):
+        Engine(_scene()).restore_state(arrays, scalars)
+
+
+def test_restored_cell_scratch_always_holds_the_grid():
+    """The neighbour cells' scratch follows the grid (restored arrays of another size are
+    taken, and grown where they are too small for this engine's grid: the search would write
+    past them, as it did, corrupting the heap, before restores checked), and the restored
+    run goes on as the one it came from."""
+    a, b = Engine(_scene()), Engine(_scene())
+    a.advance(50)
+    need_cols, need_cells = a._col_pair.size, a._cell_start.size
+    arrays, scalars = a.checkpoint_state()
+    for name in ("engine._cell_start", "engine._cell_fill", "engine._col_pair"):
+        arrays[name] = arrays[name][:3].copy()  # a coarser grid's
+    b.restore_state(arrays, scalars)
+    assert b._col_pair.size == need_cols and b._cell_start.size == need_cells
+    a.advance(200)
+    b.advance(200)
+    assert np.array_equal(a.state.x, b.state.x)
+
+
+def test_a_checkpoint_of_another_skin_is_refused():
+    """Another skin sizes the rebuild bands otherwise: refused, with the arrays named."""
     arrays, scalars = Engine(_scene(neighbor={"skin": 0.2})).checkpoint_state()
-    with pytest.raises(ValueError, match=r"engine._cell_start has shape"):
+    with pytest.raises(ValueError, match=r"engine._band_range has shape"):
         Engine(_scene()).restore_state(arrays, scalars)
 
 
