@@ -41,6 +41,10 @@ PIECE_SLOTS = ROW_PIECE * ROW_LANES
 # layout's ordering (`sim.kernels.rows.SORT_WINDOW`), within which a chunk's lanes may be any
 # of the window's grains.
 PREFETCH_CHUNKS = 32
+# ... on chutes of this many grains or more: below it the grain arrays stay in the caches
+# (the long-chute table costs the same a grain-step at 2,020 and 20,200 grains without it),
+# and the prefetches would only add instructions.
+PREFETCH_MIN_GRAINS = 50_000
 
 
 def buffer_size(n_terms: int, n_sums: int) -> int:
@@ -78,6 +82,7 @@ def row_forces(law, g, rows, c0, c1, deep2, buf, acc, flags, mask, defer, defer_
     # term (2,020 grains on two threads: one thread's half of the chunks took 18 of the 26
     # us all of them take on one thread).
     cap = defer_grain.size
+    far = m >= PREFETCH_MIN_GRAINS
     for lane in range(ROW_LANES):
         acc[deep_row + lane] = 0.0
     for c in range(c0, c1):
@@ -85,17 +90,17 @@ def row_forces(law, g, rows, c0, c1, deep2, buf, acc, flags, mask, defer, defer_
         length = (rows.start[c + 1] - rows.start[c]) // ROW_LANES
         r0 = np.uint64(c * ROW_LANES)
         shared = flags[c] != 0
-        # the grains of the chunks PREFETCH_CHUNKS on (`sim.kernels.prefetch`)
-        ahead = np.uint64(min((c + PREFETCH_CHUNKS) * ROW_LANES, m - 1))
-        prefetch(g.x, ahead)
-        prefetch(g.y, ahead)
-        prefetch(g.vdx, ahead)
-        prefetch(g.vdy, ahead)
-        prefetch(g.fx, ahead)
-        prefetch(g.fy, ahead)
-        if contact.rotates(law):
-            prefetch(g.wd, ahead)
-            prefetch(g.torque, ahead)
+        if far:  # the grains of the chunks PREFETCH_CHUNKS on (`sim.kernels.prefetch`)
+            ahead = np.uint64(min((c + PREFETCH_CHUNKS) * ROW_LANES, m - 1))
+            prefetch(g.x, ahead)
+            prefetch(g.y, ahead)
+            prefetch(g.vdx, ahead)
+            prefetch(g.vdy, ahead)
+            prefetch(g.fx, ahead)
+            prefetch(g.fy, ahead)
+            if contact.rotates(law):
+                prefetch(g.wd, ahead)
+                prefetch(g.torque, ahead)
         for q in range(n_sums * ROW_LANES):
             acc[q] = 0.0
         for q0 in range(0, length, ROW_PIECE):
