@@ -4,11 +4,12 @@ Only the mobile grains (indices < n_mobile) are integrated; base disks never mov
 two force evaluations a grain needs the closing half kick of step k, its contribution to
 the layer profiles (full-step velocity), the opening half kick of step k+1, then the drift.
 The kicks and the damping velocities (below) are vectorised loops (`both_kicks` between
-profile samples; `closing_kick`, `add_to_layers`, `opening_kick` at a sample), the drift
-another (`drift_range`), kept separate because its rare branches (wall, checks) slow a fused
-loop down by an order of magnitude (measured: 55 ns against 4 ns a grain). One thread runs
-them over all grains, threads each over a run of whole blocks of GRAIN_BLOCK grains
-(`sim.kernels.layout`), SWEEP_BLOCKS blocks at a time. The profile sums are kept per block whoever runs it, and
+profile samples; `closing_kick`, `add_to_layers` and the opening half of `both_kicks` at a
+sample), the drift another (`drift_range`), kept separate because its rare branches (wall,
+checks) slow a fused loop down by an order of magnitude (measured: 55 ns against 4 ns a
+grain). One thread runs them over all grains, threads each over a run of whole blocks of
+GRAIN_BLOCK grains (`sim.kernels.layout`), SWEEP_BLOCKS blocks at a time. The profile sums
+are kept per block whoever runs it, and
 the displacement ranges per run (their minima and maxima are exact in any order), so the
 result does not depend on the threads. Grain indices are unsigned in these loops: the
 negative-index test on every access cost 60 % of them (kick and drift, 2,020 grains: 24 ->
@@ -65,7 +66,7 @@ def accelerations(law, fx, fy, torque, inv_mass, inv_inertia, i, half_dt, gx, gy
 
 # A step with a profile sample (and the first and last step of a call) kicks in three
 # passes: the closing half kick, the profile sums (from the full-step velocities), the
-# opening half kick. The kicks are loops with no branch, which LLVM vectorises; one loop
+# opening half kick (`both_kicks` without its closing half). The kicks are loops with no branch, which LLVM vectorises; one loop
 # doing all three per grain (with the runtime flags as branches) stayed scalar (measured
 # on the base scene: a sampled step's kicks 7.5 -> 5 us). Each grain sees the same operations
 # in the same order either way, so the same bits.
@@ -84,51 +85,6 @@ def closing_kick(law, g, a0, a1, p):
         vy[i] = vy[i] + ay
         if rotates:
             omega[i] = omega[i] + aw
-
-
-@exact_simd
-def opening_kick(law, g, a0, a1, p):
-    """The opening half kick of the next step (the same f, so the same increment), and f
-    zeroed for the next evaluation (the base disks' entries are zeroed by the caller).
-    Without ``p.predict`` the damping velocity vd IS v (the engine passes the velocity
-    arrays as vd), so it is not touched: that keeps the noalias attribute true."""
-    rotates = contact.rotates(law)
-    half_dt, gx, gy = 0.5 * p.dt, p.gx, p.gy
-    vx, vy, omega, fx, fy, torque = g.vx, g.vy, g.omega, g.fx, g.fy, g.torque
-    inv_mass, inv_inertia = g.inv_mass, g.inv_inertia
-    for i in range(np.uint64(a0), np.uint64(a1)):
-        ax, ay, aw = accelerations(law, fx, fy, torque, inv_mass, inv_inertia, i, half_dt,
-                                   gx, gy)
-        vx[i] = vx[i] + ax
-        vy[i] = vy[i] + ay
-        fx[i] = 0.0
-        fy[i] = 0.0
-        if rotates:
-            omega[i] = omega[i] + aw
-            torque[i] = 0.0
-
-
-@exact_simd
-def opening_kick_predicted(law, g, a0, a1, p):
-    """`opening_kick`, and the damping velocities vd = v(t + dt/2) + dt/2 a(t) for the
-    prediction (``protocol.damping_velocity = "predicted"``)."""
-    rotates = contact.rotates(law)
-    half_dt, gx, gy = 0.5 * p.dt, p.gx, p.gy
-    vx, vy, omega, fx, fy, torque = g.vx, g.vy, g.omega, g.fx, g.fy, g.torque
-    inv_mass, inv_inertia, vdx, vdy, wd = g.inv_mass, g.inv_inertia, g.vdx, g.vdy, g.wd
-    for i in range(np.uint64(a0), np.uint64(a1)):
-        ax, ay, aw = accelerations(law, fx, fy, torque, inv_mass, inv_inertia, i, half_dt,
-                                   gx, gy)
-        vx[i] = vx[i] + ax
-        vy[i] = vy[i] + ay
-        vdx[i] = vx[i] + ax
-        vdy[i] = vy[i] + ay
-        fx[i] = 0.0
-        fy[i] = 0.0
-        if rotates:
-            omega[i] = omega[i] + aw
-            wd[i] = omega[i] + aw
-            torque[i] = 0.0
 
 
 @exact_helper
@@ -150,11 +106,15 @@ def add_to_layers(law, g, a0, a1, p, sums):
                 sums[layer, LAYER_AREA] += area[i]
 
 
-# The closing and the opening half kick of a step with no profile sample, in one loop with
-# no branch. `simd`: its arrays carry the noalias attribute, which LLVM needs to vectorise
-# the loop; it holds here, for vd is not touched where it is v itself (no prediction).
+# The opening half kick of the next step (the same f, so the same increment), after the
+# closing one of this step where ``closing`` (the steps with no profile sample: both in one
+# loop, with no branch), and f zeroed for the next evaluation (the base disks' entries are
+# zeroed by the caller). `simd`: the arrays carry the noalias attribute, which LLVM needs to
+# vectorise the loop; it holds here, for vd is not touched where it is v itself (no
+# prediction: the engine then passes the velocity arrays as vd). ``closing`` is a select on
+# the two sums, each rounded as it would be alone.
 @exact_simd
-def both_kicks(law, g, a0, a1, p):
+def both_kicks(law, g, a0, a1, p, closing):
     rotates = contact.rotates(law)
     half_dt, gx, gy = 0.5 * p.dt, p.gx, p.gy
     vx, vy, omega, fx, fy, torque = g.vx, g.vy, g.omega, g.fx, g.fy, g.torque
@@ -162,18 +122,19 @@ def both_kicks(law, g, a0, a1, p):
     for i in range(np.uint64(a0), np.uint64(a1)):
         ax, ay, aw = accelerations(law, fx, fy, torque, inv_mass, inv_inertia, i, half_dt,
                                    gx, gy)
-        vx[i] = vx[i] + ax + ax
-        vy[i] = vy[i] + ay + ay
+        vx[i] = (vx[i] + ax) + ax if closing else vx[i] + ax
+        vy[i] = (vy[i] + ay) + ay if closing else vy[i] + ay
         fx[i] = 0.0
         fy[i] = 0.0
         if rotates:
-            omega[i] = omega[i] + aw + aw
+            omega[i] = (omega[i] + aw) + aw if closing else omega[i] + aw
             torque[i] = 0.0
 
 
 @exact_simd
-def both_kicks_predicted(law, g, a0, a1, p):
-    """`both_kicks`, and the damping velocities vd = v + a for the prediction."""
+def both_kicks_predicted(law, g, a0, a1, p, closing):
+    """`both_kicks`, and the damping velocities vd = v(t + dt/2) + dt/2 a(t) for the
+    prediction (``protocol.damping_velocity = "predicted"``)."""
     rotates = contact.rotates(law)
     half_dt, gx, gy = 0.5 * p.dt, p.gx, p.gy
     vx, vy, omega, fx, fy, torque = g.vx, g.vy, g.omega, g.fx, g.fy, g.torque
@@ -181,14 +142,14 @@ def both_kicks_predicted(law, g, a0, a1, p):
     for i in range(np.uint64(a0), np.uint64(a1)):
         ax, ay, aw = accelerations(law, fx, fy, torque, inv_mass, inv_inertia, i, half_dt,
                                    gx, gy)
-        vx[i] = vx[i] + ax + ax
-        vy[i] = vy[i] + ay + ay
+        vx[i] = (vx[i] + ax) + ax if closing else vx[i] + ax
+        vy[i] = (vy[i] + ay) + ay if closing else vy[i] + ay
         vdx[i] = vx[i] + ax
         vdy[i] = vy[i] + ay
         fx[i] = 0.0
         fy[i] = 0.0
         if rotates:
-            omega[i] = omega[i] + aw + aw
+            omega[i] = (omega[i] + aw) + aw if closing else omega[i] + aw
             wd[i] = omega[i] + aw
             torque[i] = 0.0
 
@@ -435,9 +396,9 @@ def kick_drift_part(law, g, p, w, part, n_parts, finish, start_next, accumulate,
             # bits. (Measured on the base scene: the kicks of a step 2.2 -> 1.6 us without
             # the two calls a block, each of which passes the structures' every array field.)
             if p.predict:
-                both_kicks_predicted(law, g, a0, a1, p)
+                both_kicks_predicted(law, g, a0, a1, p, True)
             else:
-                both_kicks(law, g, a0, a1, p)
+                both_kicks(law, g, a0, a1, p, True)
         else:
             if finish:
                 closing_kick(law, g, a0, a1, p)
@@ -447,9 +408,9 @@ def kick_drift_part(law, g, p, w, part, n_parts, finish, start_next, accumulate,
                                   w.layer_sums[b])
             if start_next:
                 if p.predict:
-                    opening_kick_predicted(law, g, a0, a1, p)
+                    both_kicks_predicted(law, g, a0, a1, p, False)
                 else:
-                    opening_kick(law, g, a0, a1, p)
+                    both_kicks(law, g, a0, a1, p, False)
         if do_drift:
             sweep_status, sweep_bad = drift_range(g, a0, a1, p, bands)
             if status == OK and sweep_status != OK:  # the first bad grain in index order

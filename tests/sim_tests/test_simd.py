@@ -129,13 +129,15 @@ def test_kicks_between_profile_samples_give_the_same_trajectory(extra):
 
 
 @pytest.mark.skipif(not _jit.NOALIAS, reason="this Numba has no noalias flag: scalar fallback")
-@pytest.mark.parametrize("kick", ["both_kicks", "both_kicks_predicted", "closing_kick",
-                                  "opening_kick", "opening_kick_predicted"])
-def test_the_kicks_are_vectorised(kick):
+@pytest.mark.parametrize("kick, closing", [("both_kicks", True), ("both_kicks", False),
+                                           ("both_kicks_predicted", True),
+                                           ("both_kicks_predicted", False), ("closing_kick", None)])
+def test_the_kicks_are_vectorised(kick, closing):
     from sim.kernels import integrate
 
     eng = _engine(True)
-    asm = _jit.fresh_asm(getattr(integrate, kick), eng._law(), eng._grains(), 0, 64, eng._params())
+    args = (eng._law(), eng._grains(), 0, 64, eng._params()) + (() if closing is None else (closing,))
+    asm = _jit.fresh_asm(getattr(integrate, kick), *args)
     assert len(re.findall(r"\bv(add|mul)pd\s+[^\n]*" + _jit.VECTOR_REGISTER, asm)) >= 4
 
 
