@@ -83,11 +83,7 @@ class Engine:
         n = self.state.n
         self.max_radius = float(self.state.radius.max())
         self.small_radius = self._small_class_radius()
-        cell_w = cell_width(ch.length, scene.neighbor.skin, self.small_radius)
-        n_cols = int(round(ch.length / cell_w))
-        rows = max(64, 2 * n // n_cols + 8)
-        if ch.top_wall:
-            rows = max(rows, int(ch.height / cell_w) + 8)
+        n_cols, rows = self._cell_grid()
         self._cell_of = np.zeros(n, INDEX)
         self._cell_items = np.zeros(n, INDEX)
         self._cell_start = np.zeros(rows * n_cols + 1, np.int64)
@@ -168,9 +164,7 @@ class Engine:
         t = max(min(int(threads), MAX_THREADS), 1)
         self.n_threads = threads
         self.parallel = t > 1
-        ch = self.scene.chute
-        n_cols = int(round(ch.length / cell_width(ch.length, self.scene.neighbor.skin,
-                                                  self.small_radius)))
+        n_cols = self._cell_grid()[0]
         self._slab_col = np.zeros(t + 1, np.int64)
         self._slab_pair = np.zeros(t + 1, np.int64)
         self._col_pair = np.zeros(n_cols + 1, np.int64)
@@ -581,15 +575,26 @@ class Engine:
     _CHECKPOINT_SKIP = frozenset({"scene", "rng", "state", "_band_grain", "_band_start",
                                   "_band_x_ref", "_band_y_ref"})
 
+    def _cell_grid(self) -> tuple[int, int]:
+        """(cell columns, cell rows to allocate) of the pair search's grid: the columns
+        follow the skin and the small grains' radius (`sim.kernels.neighbors.cell_width`);
+        the rows hold twice the grains' mean column height (the build clamps into the rows
+        it has, which keeps the list exact) and the height up to the top wall."""
+        ch = self.scene.chute
+        cell_w = cell_width(ch.length, self.scene.neighbor.skin, self.small_radius)
+        n_cols = int(round(ch.length / cell_w))
+        rows = max(64, 2 * self.state.n // n_cols + 8)
+        if ch.top_wall:
+            rows = max(rows, int(ch.height / cell_w) + 8)
+        return n_cols, rows
+
     def _fit_build_scratch(self) -> None:
         """Cell and column scratch at least as large as this engine's grid needs (restored
         arrays of a coarser grid would let the pair search write past them)."""
-        ch = self.scene.chute
-        n_cols = int(round(ch.length / cell_width(ch.length, self.scene.neighbor.skin,
-                                                  self.small_radius)))
+        n_cols, rows = self._cell_grid()
         if self._col_pair.size < n_cols + 1:
             self._col_pair = np.zeros(n_cols + 1, np.int64)
-        cells = max(64, 2 * self.state.n // n_cols + 8) * n_cols + 1
+        cells = rows * n_cols + 1
         if self._cell_start.size < cells:
             self._cell_start = np.zeros(cells, np.int64)
             self._cell_fill = np.zeros(cells, np.int64)

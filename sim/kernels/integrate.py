@@ -66,10 +66,10 @@ def accelerations(law, fx, fy, torque, inv_mass, inv_inertia, i, half_dt, gx, gy
 
 # A step with a profile sample (and the first and last step of a call) kicks in three
 # passes: the closing half kick, the profile sums (from the full-step velocities), the
-# opening half kick (`both_kicks` without its closing half). The kicks are loops with no branch, which LLVM vectorises; one loop
-# doing all three per grain (with the runtime flags as branches) stayed scalar (measured
-# on the base scene: a sampled step's kicks 7.5 -> 5 us). Each grain sees the same operations
-# in the same order either way, so the same bits.
+# opening half kick (`both_kicks` without its closing half). The kicks are loops with no
+# branch, which LLVM vectorises; one loop doing all three per grain (with the runtime flags
+# as branches) stayed scalar (measured on the base scene: a sampled step's kicks 7.5 -> 5
+# us). Each grain sees the same operations in the same order either way, so the same bits.
 @exact_simd
 def closing_kick(law, g, a0, a1, p):
     """v += dt/2 (f/m + g), omega += dt/2 tau/I for grains a0 <= i < a1."""
@@ -315,7 +315,7 @@ def widen_bands(g, a0, a1, p, band_range):
                 continue
             lo_x, hi_x = band_range[b, 0], band_range[b, 1]
             lo_y, hi_y = band_range[b, 2], band_range[b, 3]
-            # unsigned indices, as in the kicks (here: 3.1 -> 1.8 us with the bands)
+            # (unsigned indices, as in the kicks)
             for t in range(t0, t1):
                 i = np.uint64(grain[t])
                 dx = x[i] + image_x[i] * period - x_ref[t]

@@ -136,7 +136,8 @@ def test_the_kicks_are_vectorised(kick, closing):
     from sim.kernels import integrate
 
     eng = _engine(True)
-    args = (eng._law(), eng._grains(), 0, 64, eng._params()) + (() if closing is None else (closing,))
+    args = (eng._law(), eng._grains(), 0, 64, eng._params())
+    args += () if closing is None else (closing,)
     asm = _jit.fresh_asm(getattr(integrate, kick), *args)
     assert len(re.findall(r"\bv(add|mul)pd\s+[^\n]*" + _jit.VECTOR_REGISTER, asm)) >= 4
 
