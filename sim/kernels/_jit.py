@@ -13,10 +13,11 @@ grain data through the row layout and writes a private buffer, the lanes' sums a
 forces. LLVM vectorises it only if it knows that none of the arrays it writes is one it
 reads, which it cannot prove for arrays passed as arguments (and which holds: the only
 arrays passed twice, the velocities that are also the damping velocities and the empty
-angular arrays of a law without rotation, are only read); Numba's compiler has a flag for exactly that (``noalias``: every
-array pointer argument gets LLVM's noalias attribute) but no decorator option, so it is
-mapped to one here when this Numba has it (checked at import; 0.68.1 has). Without it the
-same code compiles to the scalar loop, with the same results. ``CHUTE_KERNELS_NOALIAS=0``
+angular arrays of a law without rotation, are only read); Numba's compiler has a flag for
+exactly that (``noalias``: every array pointer argument gets LLVM's noalias attribute) but
+no decorator option, so it is mapped to one here when this Numba has it (checked at
+import; 0.68.1 has). Without it the same code compiles to the scalar loop, with the same
+results. ``CHUTE_KERNELS_NOALIAS=0``
 forces the fallback (to measure or test it).
 """
 

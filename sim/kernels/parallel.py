@@ -5,16 +5,18 @@
   and the regions are closed up in slab order, which gives exactly the serial list (the
   serial build visits the columns in the same order). Slab t's pairs are then
   split.chunk[t] <= k < split.chunk[t + 1].
-- Forces: the row layout (`sim.kernels.rows`, built from the closed-up list, serially) is
-  cut into ``threads`` runs of chunks holding equal numbers of slots (split.part), and
-  each thread adds its run's forces into the one set of force arrays. A grain touched by
-  the chunks of two threads (as a lane or as a partner) would be written by both:
-  `classify` marks such grains exactly (every chunk's grains are scanned), their terms are
-  set aside by the threads and added after them in the serial order (`sim.kernels.forces`).
-  Every grain's forces are thus summed in the serial order; no per-thread copies, one
-  parallel region. The grains are stored in cell order (`sim.engine.Engine._sort_grains`),
-  so a run of chunks is a stretch of the chute and only the grains near its two ends are
-  shared (the fixed base disks have no rows: they are touched only from above).
+- Forces: the row layout (`sim.kernels.rows`, built from the closed-up list: its
+  orientation and order on one thread, its filling, padding and marking shared out) is cut
+  into ``threads`` runs of chunks holding equal numbers of slots (split.part), and each
+  thread adds its run's forces into the one set of force arrays. A grain touched by the
+  chunks of two threads (as a lane or as a partner) would be written by both: the build
+  marks such grains exactly (`touch_grains`, `mark_shared`: every chunk's grains are
+  scanned) and flags the chunks that touch one (`flag_chunks`); their terms are set aside
+  by the threads and added after them in the serial order (`sim.kernels.forces`). Every
+  grain's forces are thus summed in the serial order; no per-thread copies, one parallel
+  region. The grains are stored in cell order (`sim.engine.Engine._sort_grains`), so a run
+  of chunks is a stretch of the chute and only the grains near its two ends are shared (the
+  fixed base disks have no rows: they are touched only from above).
 - Kicks and drift: the fixed grain blocks of `sim.kernels.integrate` shared out, a run of
   whole blocks a thread; each block keeps its own profile sums, so nothing depends on
   which thread ran it.

@@ -226,9 +226,10 @@ def test_build_pairs_on_random_points_with_many_sizes(small_radius):
     image = np.zeros(n, np.int64)
     found = ks.pairs(cap, index=np.int64)
     col_pair = np.zeros(2000, np.int64)
-    got = build_pairs(LJFrictional(100.0, 100.0, 0.5), ks.grains(x, y, radius, n_mobile, image_x=image),
-                      found, ks.rows(cap, n, n_mobile), ks.cells(n, 1999), ks.params(period, skin, small_radius, radius.max()),
-                      col_pair)
+    got = build_pairs(LJFrictional(100.0, 100.0, 0.5),
+                      ks.grains(x, y, radius, n_mobile, image_x=image), found,
+                      ks.rows(cap, n, n_mobile), ks.cells(n, 1999),
+                      ks.params(period, skin, small_radius, radius.max()), col_pair)
     np.testing.assert_allclose(x + image * period, x_given + (x_given * 0 + period)
                                * np.r_[np.arange(-5, 5), np.zeros(n - 10)], rtol=1e-13)
     assert np.all((x >= 0) & (x < period))
