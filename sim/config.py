@@ -156,9 +156,10 @@ class Neighbor:
                                  # exceeds skin/2 (sim.kernels.neighbors)
     sort_interval: int = 1000    # steps between re-sorting the grains into cell order in
                                  # memory (sim.engine: keeps long chutes cache-friendly); 0: never
-    # when to rebuild: "local", when grains in neighbouring height bands have moved apart
-    # by skin/2 (sim.kernels.integrate.rebuild_range), or "global", by the spread of all
-    # displacements (the classic criterion: rebuilds twice as often in the base flow)
+    # when to rebuild: "local", when grains within a few neighbouring height bands have
+    # moved apart by skin/2 (sim.kernels.integrate.rebuild_range), or "global", by the
+    # spread of all displacements (the classic criterion: rebuilds twice as often in the
+    # base flow)
     rebuild_criterion: str = "local"
 
 

@@ -18,11 +18,13 @@ from sim.config import Scene, stability_dt_limit
 from sim.kernels import contact
 from sim.kernels import status as st
 from sim.kernels.advance import advance, contact_forces
-from sim.kernels.integrate import (LAYER_AREA, LAYER_COUNT, LAYER_LARGE, LAYER_OMEGA, LAYER_VX,
-                                   N_LAYER_SUMS, n_grain_blocks, store_bands)
+from sim.kernels.integrate import (BAND_WINDOW, LAYER_AREA, LAYER_COUNT, LAYER_LARGE,
+                                   LAYER_OMEGA, LAYER_VX, N_LAYER_SUMS, n_grain_blocks,
+                                   store_bands)
 from sim.kernels import rows as rows_layout
 from sim.kernels.forces import buffer_size
-from sim.kernels.layout import ROW_LANES, Cells, Grains, Pairs, Params, Rows, Serial, Split, Work
+from sim.kernels.layout import (ROW_LANES, Cells, Grains, Pairs, Params, Rows, Serial, Split, Work,
+                               line_aligned_zeros)
 from sim.kernels.neighbors import build_pairs, cell_width
 from sim.kernels.observe import max_overlap, surface_height
 from sim.kernels.parallel import build_pairs_parallel
@@ -103,9 +105,10 @@ class Engine:
         self._y_ref = np.zeros(self.state.n_mobile)
         self._band_ref = np.zeros(self.state.n_mobile, np.int32)
         self._disp_range = np.zeros(2)  # half range of displacements since the build
-        # height bands of the rebuild criterion (sim.kernels.integrate.rebuild_range): at
-        # least the largest contact distance + 2 skins high; "global" is a single band
-        band_h = 2.0 * float(self.state.radius.max()) + 2.0 * scene.neighbor.skin
+        # height bands of the rebuild criterion (sim.kernels.integrate.rebuild_range): the
+        # largest contact distance + 2 skins in BAND_WINDOW - 1 bands; "global" is one band
+        band_h = ((2.0 * float(self.state.radius.max()) + 2.0 * scene.neighbor.skin)
+                  / (BAND_WINDOW - 1))
         local = scene.neighbor.rebuild_criterion == "local"
         self._inv_band_h = 1.0 / band_h if local else 0.0
         n_bands = int(math.ceil(ch.height / band_h)) + 1 if local else 1
@@ -121,6 +124,10 @@ class Engine:
         parts = max(min(int(scene.parallel.threads), MAX_THREADS), 1)
         self._band_parts = np.zeros((parts, n_bands, 4))  # one a thread
         self._block_status = np.zeros((parts, 2), np.int64)
+        self._part_step = np.zeros(parts)  # each thread's largest step in the drift
+        # a bound on the half range since the build (+inf: the next drift takes the ranges)
+        # and the last drift's largest step (sim.kernels.integrate.drift_status)
+        self._disp_bound = np.array([np.inf, 0.0])
         self._grain_area = np.pi * self.state.radius ** 2  # for the area-fraction profile
         # velocities the damping forces see (sim.kernels.integrate); 0 for base disks
         self._predict = scene.protocol.damping_velocity == "predicted"
@@ -172,7 +179,8 @@ class Engine:
         self._split_part = np.zeros(t + 1, np.int64)
         self._grain_touch = np.zeros((t, self.state.n) if self.parallel else (0, 0), np.uint8)
         self._grain_mask = np.zeros(self.state.n if self.parallel else 0, np.uint8)
-        self._bufs = np.zeros((t, buffer_size(self._n_terms, self._n_sums)))
+        # one row a thread, each on lines of its own (layout.line_aligned_zeros)
+        self._bufs = line_aligned_zeros((t, buffer_size(self._n_terms, self._n_sums)))
         self._deep_out = np.zeros(t, np.int64)
         if self.parallel:
             self._grow_defer(self.state.n)
@@ -238,6 +246,7 @@ class Engine:
         self._y_ref[:] = s.y[:m]
         store_bands(g, self._inv_band_h, self._band_range.shape[0] - 1)
         self._disp_range[:] = 0.0
+        self._disp_bound[0] = 0.0
         self.rebuilds += 1
 
     def _sort_grains(self) -> None:
@@ -348,7 +357,8 @@ class Engine:
     def _work(self) -> Work:
         return Work(self._layer_sums, self._band_parts, self._band_range, self._disp_range,
                     self._block_status, self._profile_steps, self._diag, self._stress_sums,
-                    self._base_force, self._dissipation, self._stress_steps)
+                    self._base_force, self._dissipation, self._stress_steps, self._part_step,
+                    self._disp_bound)
 
     @property
     def _pair_arrays(self):
@@ -572,8 +582,19 @@ class Engine:
     # (an engine made from another run's state may size them otherwise), and the build
     # adapts to any size that holds the grid's columns; a restore makes sure they do
     _BUILD_SCRATCH = frozenset({"_cell_start", "_cell_fill", "_col_pair"})
+    # (the bound of the displacements' half range is not kept either: a restore sets it to
+    # +inf, so the next drift takes the ranges, and the run goes on as it would have)
     _CHECKPOINT_SKIP = frozenset({"scene", "rng", "state", "_band_grain", "_band_start",
-                                  "_band_x_ref", "_band_y_ref"})
+                                  "_band_x_ref", "_band_y_ref", "_part_step", "_disp_bound"})
+    # values the scene alone fixes when the engine is made (never changed after): a
+    # checkpoint with others is of another scene, whose arrays this engine would read by its
+    # own rules (e.g. another skin's bands, or damping velocities of another kind, in arrays
+    # of the same sizes); restoring it would put its values in place of the scene's. (The
+    # radius bounds are not among them: they follow the grains, which the checkpoint brings.)
+    _SCENE_SCALARS = frozenset({
+        "engine.rotating", "engine._deep2", "engine.law_name", "engine._n_terms",
+        "engine._n_sums", "engine._inv_band_h", "engine._predict", "engine.n_layers",
+        "engine.samples_stress", "engine.n_threads", "engine.parallel"})
 
     def _cell_grid(self) -> tuple[int, int]:
         """(cell columns, cell rows to allocate) of the pair search's grid: the columns
@@ -621,10 +642,29 @@ class Engine:
         scalars["rng"] = self.rng.bit_generator.state
         return arrays, scalars
 
-    def restore_state(self, arrays: dict[str, np.ndarray], scalars: dict) -> None:
+    # what the rebuild criterion's bands are made of: the band height, and the displacement
+    # ranges, which the drift of every step computes afresh from the displacements since
+    # the build (each grain's band follows from its reference height: store_bands)
+    _BAND_LAYOUT = frozenset({"engine._inv_band_h", "engine._band_range", "engine._band_parts"})
+
+    def restore_state(self, arrays: dict[str, np.ndarray], scalars: dict, *,
+                      same_scene: bool = False) -> None:
         """Put back a `checkpoint_state`; ValueError if it does not fit this engine (another
-        scene or another software version)."""
+        scene or another software version).
+
+        ``same_scene``: the caller knows the checkpoint is of this engine's scene (a resumed
+        run, whose scene comes from the checkpoint). Then bands of another height (software
+        that cut the flow into other bands) are not refused: this engine's bands are taken,
+        each grain's band recomputed from its reference height, and the displacement
+        ranges left to the next drift, which computes them from the restored positions."""
         have_arrays, have_scalars = self.checkpoint_state()
+        if same_scene:  # this engine's own bands (for this software, the checkpoint's)
+            arrays, scalars = dict(arrays), dict(scalars)
+            for k in self._BAND_LAYOUT:
+                if k in have_arrays:
+                    arrays[k] = have_arrays[k]
+                else:
+                    scalars[k] = have_scalars[k]
         problems = []
         for kind, have, got in (("array", have_arrays, arrays), ("value", have_scalars, scalars)):
             missing = sorted(set(have) - set(got))
@@ -643,6 +683,10 @@ class Engine:
                   and key.split(".", 1)[1] not in self._GROWN_BUFFERS | self._BUILD_SCRATCH):
                 problems.append(f"{key} has shape {value.shape}, expected "
                                 f"{have_arrays[key].shape}")
+        for key in sorted(self._SCENE_SCALARS & set(scalars) & set(have_scalars)):
+            if scalars[key] != have_scalars[key]:
+                problems.append(f"{key} is {scalars[key]!r}, this scene's is "
+                                f"{have_scalars[key]!r}")
         if problems:
             raise ValueError("the checkpoint does not fit this engine (another scene or "
                              "software version?): it " + "; ".join(problems))
@@ -662,5 +706,6 @@ class Engine:
             setattr(objs[prefix + "."], name, value)
         self.rng.bit_generator.state = scalars["rng"]
         self._fit_build_scratch()
+        self._disp_bound[0] = np.inf
         # the band order, from the restored reference positions and bands (as at the build)
         store_bands(self._grains(), self._inv_band_h, self._band_range.shape[0] - 1)

@@ -257,11 +257,15 @@ def engine_from_checkpoint(scene: Scene, ckpt) -> Engine:
     arrays, scalars = ckpt.engine_state()
     m = int(scalars["state.n_mobile"])
     omega = arrays.get("state.omega")
+    # species is kept in grain-id order, the per-grain arrays in storage order
+    species, order = arrays["engine.species"], arrays.get("engine.grain_order")
+    if order is not None and order.shape == species.shape:
+        species = species[order]
     grains = InitialGrains(
         x=arrays["state.x"][:m].copy(), y=arrays["state.y"][:m].copy(),
         vx=arrays["state.vx"][:m].copy(), vy=arrays["state.vy"][:m].copy(),
         omega=omega[:m].copy() if omega is not None and omega.size else np.zeros(m),
-        diameter=2 * arrays["state.radius"][:m], species=arrays["engine.species"].copy())
+        diameter=2 * arrays["state.radius"][:m], species=species.copy())
     eng = Engine(scene, grains=grains)
     eng.restore_state(arrays, scalars)
     return eng

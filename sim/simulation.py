@@ -388,7 +388,7 @@ class Simulation:
         """Put the engine and the simulation's own state back from a checkpoint (whose
         scene is this one's, up to its length). ValueError if it does not fit."""
         eng = self.engine
-        eng.restore_state(*ckpt.engine_state())
+        eng.restore_state(*ckpt.engine_state(), same_scene=True)
         sim_state = ckpt.meta.get("simulation", {})
         key = f"{SIM_PREFIX}x_tilt"
         self._x_tilt = ckpt.arrays[key].copy() if key in ckpt.arrays else None

@@ -137,6 +137,7 @@ def finish_rebuild(n_pairs, g, pairs, split, p, w, step):
     store_bands(g, p.inv_band_h, w.band_range.shape[0] - 1)
     w.disp_range[0] = 0.0
     w.disp_range[1] = 0.0
+    w.disp_bound[0] = 0.0
     return False
 
 

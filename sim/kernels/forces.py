@@ -32,7 +32,7 @@ import numpy as np
 
 from sim.kernels import contact
 from sim.kernels._jit import helper, inline, simd
-from sim.kernels.layout import ROW_LANES, ROW_PIECE
+from sim.kernels.layout import CACHE_LINE, ROW_LANES, ROW_PIECE
 from sim.kernels.prefetch import prefetch
 
 # Columns of the force buffer: the slots of one piece of a chunk.
@@ -49,8 +49,12 @@ PREFETCH_MIN_GRAINS = 50_000
 
 def buffer_size(n_terms: int, n_sums: int) -> int:
     """Doubles of one thread's force buffer: a piece's terms, then the lanes' sums and
-    their least r**2 - deep2 r_c**2 (`row_forces`)."""
-    return n_terms * PIECE_SLOTS + (n_sums + 1) * ROW_LANES
+    their least r**2 - deep2 r_c**2 (`row_forces`); rounded up to whole cache lines, so
+    that the threads' buffers, rows of one array aligned to a line
+    (`sim.kernels.layout.line_aligned_zeros`), share no line."""
+    doubles = n_terms * PIECE_SLOTS + (n_sums + 1) * ROW_LANES
+    per_line = CACHE_LINE // 8
+    return -(-doubles // per_line) * per_line
 
 
 @inline

@@ -34,7 +34,8 @@ import math
 import numpy as np
 
 from sim.kernels import contact
-from sim.kernels._jit import exact_helper, exact_inline, exact_simd, helper
+from sim.kernels._jit import exact_helper, exact_inline, exact_simd, helper, inline
+from sim.kernels.floatbits import bits_float, float_bits
 from sim.kernels.layout import GRAIN_BLOCK
 from sim.kernels.status import BELOW_BASE, DIAG_GRAIN, NONFINITE, OK, TOO_FAST
 
@@ -196,91 +197,116 @@ def store_bands(g, inv_band_h, top_band):
             g.band_y_ref[t] = g.y_ref[i]
 
 
+# Non-empty rebuild bands whose displacements are taken together (`rebuild_range`); the
+# engine makes the bands (rc_max + 2 skin) / (BAND_WINDOW - 1) high.
+BAND_WINDOW = 4
+
+
+@inline
+def _band_box(band_range, b, has_fixed):
+    """Band b's lowest and highest x and y displacement (band 0 holds the fixed base disks,
+    whose displacement is 0); lo > hi: no grain."""
+    lo_x, hi_x = band_range[b, 0], band_range[b, 1]
+    lo_y, hi_y = band_range[b, 2], band_range[b, 3]
+    if b == 0 and has_fixed:
+        lo_x, hi_x = min(lo_x, 0.0), max(hi_x, 0.0)
+        lo_y, hi_y = min(lo_y, 0.0), max(hi_y, 0.0)
+    return lo_x, hi_x, lo_y, hi_y
+
+
 @helper
 def rebuild_range(band_range, has_fixed, disp_range):
     """The half range (x, y) of the displacements that must stay below skin / 2.
 
-    The grains are grouped in bands by their height at the build, each band at least
-    rc_max + 2 skin high (the engine sizes them). For two grains in the same or adjacent
-    non-empty bands, |d_i - d_j| <= 2 |(hx, hy)| of the union of the two bands (its
-    midpoint lies within the half range of both); two grains k non-empty bands apart were
-    at least (k - 1) band heights apart at the build and have moved by less than k skins
-    relative to each other, so they cannot have come into contact unlisted. The worst union
-    of neighbouring bands therefore decides. In a sheared flow that is the shear across two
-    bands, not across the whole depth: rebuilds are rarer. One band is the classic global
-    criterion. Fixed base disks (displacement 0) belong to band 0.
+    The grains are grouped in bands by their height at the build, h = (rc_max + 2 skin) /
+    (W - 1) high (W = BAND_WINDOW; the engine sizes them), and the displacements are taken
+    together over each window of W consecutive non-empty bands. For two grains in one
+    window, |d_i - d_j| <= 2 |(hx, hy)| of the window (its midpoint lies within the half
+    range of both), so below the skin: a pair unlisted at the build (r >= R_i + R_j + skin)
+    cannot have come into contact. Two grains m >= W non-empty bands apart were at least
+    (m - 1) h >= rc_max + 2 skin apart at the build (whole bands lie between them); a chain
+    of c = ceil(m / (W - 1)) windows links them, each window overlapping the next in a
+    non-empty band, so they have moved by less than c skins relative to each other, and
+    (m - 1) h - c skin >= (m - 1) rc_max / (W - 1) >= rc_max: they cannot touch either.
+    The worst window therefore decides. In a sheared flow that is the shear across a window,
+    rc_max + 2 skin + h high (W = 2, bands rc_max + 2 skin high, takes twice that; W = 4
+    two thirds of it), not across the whole depth (the global criterion: one band).
+    Fixed base disks (displacement 0) belong to band 0.
     """
     best = -1.0
-    prev = -1
     for b in range(band_range.shape[0]):
-        lo_x, hi_x = band_range[b, 0], band_range[b, 1]
-        lo_y, hi_y = band_range[b, 2], band_range[b, 3]
-        if b == 0 and has_fixed:
-            lo_x, hi_x = min(lo_x, 0.0), max(hi_x, 0.0)
-            lo_y, hi_y = min(lo_y, 0.0), max(hi_y, 0.0)
+        lo_x, hi_x, lo_y, hi_y = _band_box(band_range, b, has_fixed)
         if lo_x > hi_x:  # no grain in this band
             continue
-        if prev >= 0:
-            p_lo_x, p_hi_x = band_range[prev, 0], band_range[prev, 1]
-            p_lo_y, p_hi_y = band_range[prev, 2], band_range[prev, 3]
-            if prev == 0 and has_fixed:
-                p_lo_x, p_hi_x = min(p_lo_x, 0.0), max(p_hi_x, 0.0)
-                p_lo_y, p_hi_y = min(p_lo_y, 0.0), max(p_hi_y, 0.0)
-            lo_x, hi_x = min(lo_x, p_lo_x), max(hi_x, p_hi_x)
-            lo_y, hi_y = min(lo_y, p_lo_y), max(hi_y, p_hi_y)
+        # the window ending at band b: b and the W - 1 non-empty bands below it
+        taken = 1
+        for a in range(b - 1, -1, -1):
+            if taken == BAND_WINDOW:
+                break
+            a_lo_x, a_hi_x, a_lo_y, a_hi_y = _band_box(band_range, a, has_fixed)
+            if a_lo_x > a_hi_x:
+                continue
+            lo_x, hi_x = min(lo_x, a_lo_x), max(hi_x, a_hi_x)
+            lo_y, hi_y = min(lo_y, a_lo_y), max(hi_y, a_hi_y)
+            taken += 1
         hx = 0.5 * (hi_x - lo_x)
         hy = 0.5 * (hi_y - lo_y)
         if hx * hx + hy * hy > best:
             best = hx * hx + hy * hy
             disp_range[0] = hx
             disp_range[1] = hy
-        prev = b
     if best < 0.0:  # no grain at all
         disp_range[0] = 0.0
         disp_range[1] = 0.0
 
 
-# The drift of a grain block, in three loops. A first loop with no branch and no store,
-# which LLVM vectorises, asks whether any grain needs the careful path (a non-finite or too
-# long step, the top wall, the base); nearly always none does, and a second vectorised loop
-# moves them, a third widens the displacement ranges (a scatter into the bands, scalar).
-# Otherwise the careful loop does all of it grain by grain. Every one is compiled without
-# contraction (as the kicks: whether LLVM fuses x + dt v into an FMA must not depend on
-# which loop ran), so the paths give the same bits. Measured on the base scene (2,020
-# grains, one thread): 9.7 ns a grain as one branchy loop, of which the bands 4.4.
+# The drift of a grain block, in two loops. A first loop with no branch and no store, which
+# LLVM vectorises, asks whether any grain needs the careful path (a non-finite or too long
+# step, the top wall, the base) and takes the largest step; nearly always none does, and a
+# second vectorised loop moves them. Otherwise the careful loop does it grain by grain.
+# Every one is compiled without contraction (as the kicks: whether LLVM fuses x + dt v
+# into an FMA must not depend on which loop ran), so the paths give the same bits.
+# Measured on the base scene (2,020 grains, one thread): 9.7 ns a grain as one branchy
+# loop, of which the bands 4.4. The displacement ranges of the rebuild criterion are not
+# taken here but only on the steps whose largest steps could have brought them to the
+# limit (`drift_status`, `widen_part`).
 @helper
-def drift_range(g, a0, a1, p, band_range):
+def drift_range(g, a0, a1, p):
     """x += dt v for grains a0 <= i < a1, with the top wall and the checks: returns (status,
-    first bad grain or -1), and widens band_range[band] (lowest and highest x and y
-    displacement since the last build) with each grain's, its band g.band_ref being that of
-    its height at the build (`store_bands`)."""
-    if needs_care(g, a0, a1, p):
-        return drift_careful(g, a0, a1, p, band_range)
+    first bad grain or -1, the largest squared step |dt v|**2 of a grain)."""
+    care, step2 = needs_care(g, a0, a1, p)
+    if care:
+        return drift_careful(g, a0, a1, p)
     move(g, a0, a1, p)
-    widen_bands(g, a0, a1, p, band_range)
-    return OK, -1
+    return OK, -1, step2
 
 
 @exact_simd
 def needs_care(g, a0, a1, p):
     """Whether the step of any grain a0 <= i < a1 is not finite, longer than
     p.max_step_fraction of its radius, above the top wall or below the base (the careful
-    path's cases), computed as drift_careful does."""
+    path's cases), computed as drift_careful does; and the largest squared step (meaningful
+    when no grain needs care: then every one is finite). The maximum is taken over the
+    steps' bits (`sim.kernels.floatbits`: in order for non-negative doubles), which LLVM
+    vectorises where it does not a maximum of doubles."""
     x, y, vx, vy, radius = g.x, g.y, g.vx, g.vy, g.radius
     dt, top, use_top, use_base = p.dt, p.top, p.use_top, p.use_base
     max_step_fraction = p.max_step_fraction
     care = False
+    longest = np.int64(0)
     for i in range(np.uint64(a0), np.uint64(a1)):
         sx = dt * vx[i]
         sy = dt * vy[i]
         xi = x[i] + sx
         yi = y[i] + sy
         lim = max_step_fraction * radius[i]
+        step2 = sx * sx + sy * sy
         # xi - xi is 0 for a finite xi, NaN for an infinite or NaN one
-        plain = ((xi - xi == 0.0) & (yi - yi == 0.0) & (sx * sx + sy * sy <= lim * lim)
+        plain = ((xi - xi == 0.0) & (yi - yi == 0.0) & (step2 <= lim * lim)
                  & ((not use_top) | (yi <= top - radius[i])) & ((not use_base) | (yi >= 0.0)))
         care |= not plain
-    return care
+        longest = max(longest, float_bits(step2))
+    return care, bits_float(longest)
 
 
 @exact_simd
@@ -300,8 +326,7 @@ def widen_bands(g, a0, a1, p, band_range):
     partial one), band by band in each block (`store_bands`): the ranges are held in
     registers over a band's grains (through memory, each grain's four minima and maxima
     waited for the stores of the grain before; measured on the base scene: 3.1 -> 1.8 us a
-    step). The same displacements, computed as `drift_careful` does; their minima and
-    maxima are exact in any order."""
+    step). Their minima and maxima are exact in any order."""
     x, y, image_x, grain = g.x, g.y, g.image_x, g.band_grain
     x_ref, y_ref = g.band_x_ref, g.band_y_ref
     start = g.band_start
@@ -329,14 +354,16 @@ def widen_bands(g, a0, a1, p, band_range):
 
 
 @exact_helper
-def drift_careful(g, a0, a1, p, band_range):
-    """`drift_range` grain by grain, for a block where some grain needs care."""
+def drift_careful(g, a0, a1, p):
+    """`drift_range` grain by grain, for a block where some grain needs care. (A step the
+    top wall reflects ends nearer its start than dt |v|: the largest squared step still
+    bounds every grain's move.)"""
     x, y, vx, vy, vdy, radius = g.x, g.y, g.vx, g.vy, g.vdy, g.radius
-    image_x, x_ref, y_ref, band_ref = g.image_x, g.x_ref, g.y_ref, g.band_ref  # (as above)
-    period, dt, top, use_top, use_base = p.period, p.dt, p.top, p.use_top, p.use_base
+    dt, top, use_top, use_base = p.dt, p.top, p.use_top, p.use_base
     max_step_fraction, predict = p.max_step_fraction, p.predict
     status = OK
     bad = -1
+    longest = 0.0
     for i in range(np.uint64(a0), np.uint64(a1)):  # unsigned, as in the kicks
         sx = dt * vx[i]
         sy = dt * vy[i]
@@ -348,7 +375,9 @@ def drift_careful(g, a0, a1, p, band_range):
                 bad = np.int64(i)
             continue
         lim = max_step_fraction * radius[i]
-        if sx * sx + sy * sy > lim * lim and status == OK:
+        step2 = sx * sx + sy * sy
+        longest = max(longest, step2)
+        if step2 > lim * lim and status == OK:
             status = TOO_FAST
             bad = np.int64(i)
         if use_top:
@@ -364,28 +393,29 @@ def drift_careful(g, a0, a1, p, band_range):
             bad = np.int64(i)
         x[i] = xi
         y[i] = yi
-        dx = xi + image_x[i] * period - x_ref[i]
-        dy = yi - y_ref[i]
-        band = band_ref[i]
-        band_range[band, 0] = min(band_range[band, 0], dx)
-        band_range[band, 1] = max(band_range[band, 1], dx)
-        band_range[band, 2] = min(band_range[band, 2], dy)
-        band_range[band, 3] = max(band_range[band, 3], dy)
-    return status, bad
+    return status, bad, longest
+
+
+@inline
+def part_blocks(w, part, n_parts):
+    """The grain blocks b0 <= b < b1 of part ``part`` of ``n_parts`` (a thread's run)."""
+    n_blocks = w.layer_sums.shape[0]
+    return part * n_blocks // n_parts, (part + 1) * n_blocks // n_parts
 
 
 @helper
-def kick_drift_part(law, g, p, w, part, n_parts, finish, start_next, accumulate, do_drift):
+def kick_drift_part(law, g, p, w, part, n_parts, finish, start_next, accumulate, do_drift,
+                    widen):
     """Part ``part`` of ``n_parts`` (a run of whole grain blocks): the kicks (and profile
-    sums), then (do_drift) the drift, with its displacement ranges in w.band_parts[part] and
-    its status and first bad grain in w.block_status[part]. A long part goes SWEEP_BLOCKS
-    blocks at a time, each kicked then drifted while its arrays are in the cache (each
-    grain's kick and drift read only its own data, so the order is free)."""
-    n_blocks = w.layer_sums.shape[0]
-    b0, b1 = part * n_blocks // n_parts, (part + 1) * n_blocks // n_parts
-    status, bad = OK, -1
+    sums), then (do_drift) the drift, with its status and first bad grain in
+    w.block_status[part] and its largest squared step in w.part_step[part], and (widen)
+    its displacement ranges in w.band_parts[part]. A long part goes SWEEP_BLOCKS blocks at
+    a time, each kicked then drifted (and its ranges widened) while its arrays are in the
+    cache (each grain's kick and drift read only its own data, so the order is free)."""
+    b0, b1 = part_blocks(w, part, n_parts)
+    status, bad, longest = OK, -1, 0.0
     bands = w.band_parts[part]
-    if do_drift:
+    if widen:
         reset_bands(bands)
     for c0 in range(b0, b1, SWEEP_BLOCKS):
         c1 = min(c0 + SWEEP_BLOCKS, b1)
@@ -412,27 +442,74 @@ def kick_drift_part(law, g, p, w, part, n_parts, finish, start_next, accumulate,
                 else:
                     both_kicks(law, g, a0, a1, p, False)
         if do_drift:
-            sweep_status, sweep_bad = drift_range(g, a0, a1, p, bands)
+            sweep_status, sweep_bad, sweep_step2 = drift_range(g, a0, a1, p)
             if status == OK and sweep_status != OK:  # the first bad grain in index order
                 status, bad = sweep_status, sweep_bad
+            longest = max(longest, sweep_step2)
+            if widen:
+                widen_bands(g, a0, a1, p, bands)
     w.block_status[part, 0] = status
     w.block_status[part, 1] = bad
+    w.part_step[part] = longest
+
+
+# The rebuild criterion's displacement ranges are taken only when they could have reached
+# the limit. Between two evaluations the half range |(hx, hy)| of any window's
+# displacements grows by at most the largest step of a grain in each step (a range's ends
+# move by at most that much), so w.disp_bound[0], the last evaluated half range plus the
+# largest steps since, bounds it from above; while the bound stays within skin / 2 the list
+# is valid, as an evaluation would have said. The evaluation itself is that of every step
+# before (the same ranges, minima and maxima exact in any order), on the steps where the
+# bound reaches the limit: the rebuilds fall on the same steps, bit for bit. Measured on
+# the developed base flows (3000 steps): the ranges taken on 18 % of the steps with
+# rotation, 27 % without, 41 % at beta = 28, dt = 1.5e-3. Where the last step's largest
+# move (w.disp_bound[1]) says this step will likely need them (`will_widen`), the drift
+# widens them as it moves each sweep, while its arrays are in the cache; otherwise, if the
+# bound does reach the limit, a pass of its own takes them (`widen_part`).
+@inline
+def will_widen(p, w, do_drift):
+    """Whether this step's drift widens the ranges as it goes: the bound would reach the
+    limit if this step's largest move were twice the last one's."""
+    return do_drift and w.disp_bound[0] + 2.0 * w.disp_bound[1] > 0.5 * p.skin
 
 
 @helper
-def combine_parts(g, w, n_parts, do_drift):
+def drift_status(g, p, w, n_parts, do_drift):
     """After all parts: the first bad grain (lowest index, as one loop over all grains
-    would find it) into w.diag, and the displacement ranges into w.disp_range; returns the
-    drift status."""
+    would find it) into w.diag, and the bound on the displacements' half range grown by the
+    step's largest move; returns (the drift status, whether the ranges must be taken)."""
     if not do_drift:
-        return OK
+        return OK, False
     status = OK
-    band_range = w.band_range
-    reset_bands(band_range)
+    longest = 0.0
     for b in range(n_parts):
         if status == OK and w.block_status[b, 0] != OK:
             status = w.block_status[b, 0]
             w.diag[DIAG_GRAIN] = w.block_status[b, 1]
+        longest = max(longest, w.part_step[b])
+    w.disp_bound[1] = math.sqrt(longest)
+    w.disp_bound[0] += w.disp_bound[1]
+    # (a hair below the limit: the bound's own rounding never hides a rebuild)
+    return status, w.disp_bound[0] > 0.5 * p.skin * (1.0 - 1e-9)
+
+
+@helper
+def widen_part(g, p, w, part, n_parts):
+    """The displacement ranges of part ``part``'s grains into w.band_parts[part]."""
+    b0, b1 = part_blocks(w, part, n_parts)
+    bands = w.band_parts[part]
+    reset_bands(bands)
+    if b1 > b0:
+        widen_bands(g, b0 * GRAIN_BLOCK, min(b1 * GRAIN_BLOCK, g.n_mobile), p, bands)
+
+
+@helper
+def take_ranges(g, w, n_parts):
+    """The parts' displacement ranges into w.disp_range (the rebuild criterion), which
+    becomes the new bound."""
+    band_range = w.band_range
+    reset_bands(band_range)
+    for b in range(n_parts):
         parts = w.band_parts[b]
         for k in range(band_range.shape[0]):
             band_range[k, 0] = min(band_range[k, 0], parts[k, 0])
@@ -440,11 +517,17 @@ def combine_parts(g, w, n_parts, do_drift):
             band_range[k, 2] = min(band_range[k, 2], parts[k, 2])
             band_range[k, 3] = max(band_range[k, 3], parts[k, 3])
     rebuild_range(band_range, g.x.size > g.n_mobile, w.disp_range)
-    return status
+    w.disp_bound[0] = math.sqrt(w.disp_range[0] ** 2 + w.disp_range[1] ** 2)
 
 
 @helper
 def kick_drift(law, g, p, w, finish, start_next, accumulate, do_drift):
     """`kick_drift_part` over all grains at once, on this thread."""
-    kick_drift_part(law, g, p, w, 0, 1, finish, start_next, accumulate, do_drift)
-    return combine_parts(g, w, 1, do_drift)
+    widen = will_widen(p, w, do_drift)
+    kick_drift_part(law, g, p, w, 0, 1, finish, start_next, accumulate, do_drift, widen)
+    status, take = drift_status(g, p, w, 1, do_drift)
+    if take and not widen:
+        widen_part(g, p, w, 0, 1)
+    if take or widen:
+        take_ranges(g, w, 1)
+    return status

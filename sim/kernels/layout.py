@@ -14,6 +14,8 @@ compiled for a frictionless law never touch them.
 
 from collections import namedtuple
 
+import numpy as np
+
 # Mobile grains first (indices < n_mobile), then the fixed base disks. vdx, vdy, wd: the
 # velocities the damping forces see (the velocity arrays themselves for "half_step").
 # x_ref, y_ref: positions at the last pair-list build (mobile grains), band_ref: the height
@@ -81,14 +83,40 @@ Params = namedtuple("Params", [
 # Accumulators and scratch. layer_sums: (grain blocks, layers, N_LAYER_SUMS), the profile
 # sums of each block of GRAIN_BLOCK grains (summed over blocks when read, so the result does
 # not depend on the threads); band_parts: (threads, bands, 4) each thread's displacement
-# ranges since the build, band_range (bands, 4) all of them; disp_range: (2,) the half
-# range that decides the next rebuild; block_status: (threads, 2) each thread's drift
-# status and first bad grain; n_profile_steps: (1,); diag: `sim.kernels.status`;
-# stress_sums (layers, N_STRESS_SUMS), base_force (2,), dissipation (3,), n_stress_steps
-# (1,): the stress samples (`sim.kernels.stress`; zero-size when the scene asks for none).
+# ranges since the build, band_range (bands, 4) all of them (both as last taken);
+# disp_range: (2,) the half range that decides the next rebuild, as last taken;
+# block_status: (threads, 2) each thread's drift status and first bad grain;
+# n_profile_steps: (1,); diag: `sim.kernels.status`; stress_sums (layers, N_STRESS_SUMS),
+# base_force (2,), dissipation (3,), n_stress_steps (1,): the stress samples
+# (`sim.kernels.stress`; zero-size when the scene asks for none);
+# part_step: (threads,) each thread's largest squared step of a grain in the last drift;
+# disp_bound: (2,) an upper bound of the displacements' half range since the build (the
+# ranges are taken only when it reaches the limit: `sim.kernels.integrate.drift_status`)
+# and the last drift's largest step.
 Work = namedtuple("Work", [
     "layer_sums", "band_parts", "band_range", "disp_range", "block_status", "n_profile_steps",
-    "diag", "stress_sums", "base_force", "dissipation", "n_stress_steps"])
+    "diag", "stress_sums", "base_force", "dissipation", "n_stress_steps", "part_step",
+    "disp_bound"])
+
+# Bytes of a cache line (x86-64 and most ARM cores).
+CACHE_LINE = 64
+
+
+def line_aligned_zeros(shape, dtype=np.float64) -> np.ndarray:
+    """Zeros in C order whose first element starts a cache line.
+
+    For arrays with one row a thread (the force buffers, ``Split.bufs``): with rows a whole
+    number of lines long, no two threads' rows then share a line. numpy's own allocations
+    start 16 bytes into a line, so the end of one thread's row and the start of the next
+    shared one, which both threads wrote throughout the force pass, so the line went back
+    and forth between the cores (the force pass at 2,020 grains on two threads: 20.9 ->
+    20.4 us, one process, interleaved)."""
+    dtype = np.dtype(dtype)
+    nbytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    raw = np.zeros(nbytes + CACHE_LINE, np.uint8)
+    offset = -raw.ctypes.data % CACHE_LINE
+    return raw[offset:offset + nbytes].view(dtype).reshape(shape)
+
 
 # Grains per block of the kick and drift passes: blocks are what threads share out, and
 # each keeps its own layer sums.

@@ -5,9 +5,9 @@ every pair's separation has changed by less than the skin. A separation changes 
 |d_i - c| + |d_j - c| for ANY common vector c (d = displacement since the build), so with
 c the midpoint of the displacements' range (fixed base disks count, with d = 0), the list
 is rebuilt when the half range exceeds skin/2: in a sheared flow that is half as often as
-the usual "some grain moved skin/2". By default the range is taken only over neighbouring
-height bands (`sim.kernels.integrate.rebuild_range`, which proves it), which halves the
-rebuilds once more in the chute flow.
+the usual "some grain moved skin/2". By default the range is taken only over windows of a
+few neighbouring height bands (`sim.kernels.integrate.rebuild_range`, which proves it),
+which halves the rebuilds once more in the chute flow.
 The y extent of the cells follows the grains (cell rows beyond ``max_rows`` are clamped
 into the edge rows, which keeps the list exact because clamping never separates neighbours).
 Fixed base disks sit at indices >= n_mobile; base-base pairs are never listed. Pairs are

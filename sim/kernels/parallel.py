@@ -21,7 +21,8 @@
   whole blocks a thread; each block keeps its own profile sums, so nothing depends on
   which thread ran it.
 
-A step is two parallel regions (forces; kicks and drift), a rebuild one more. Threads never
+A step is two parallel regions (forces; kicks and drift), a step whose displacement ranges
+are taken one more (`sim.kernels.integrate.drift_status`), a rebuild one more. Threads never
 change the trajectory, the profiles or the failure reports, and the engine uses the same
 skeleton (`sim.kernels.advance`) with these passes.
 """
@@ -31,7 +32,8 @@ from numba import prange
 from sim.kernels._jit import helper, parallel_kernel
 from sim.kernels.layout import ROW_LANES
 from sim.kernels.forces import add_deferred, buffer_parts, deep_pair, row_forces
-from sim.kernels.integrate import combine_parts, kick_drift_part
+from sim.kernels.integrate import (drift_status, kick_drift_part, take_ranges, widen_part,
+                                   will_widen)
 from sim.kernels.neighbors import search_columns, sort_into_cells
 from sim.kernels.rows import fill_rows, order_rows, orient_pairs, pad_rows
 
@@ -198,6 +200,14 @@ def kick_drift_parallel(law, g, p, w, threads, finish, start_next, accumulate, d
     """`sim.kernels.integrate.kick_drift` with the grain blocks shared out among the
     threads, a run of whole blocks each."""
     n_parts = min(threads, w.layer_sums.shape[0])
+    widen = will_widen(p, w, do_drift)
     for part in prange(n_parts):
-        kick_drift_part(law, g, p, w, part, n_parts, finish, start_next, accumulate, do_drift)
-    return combine_parts(g, w, n_parts, do_drift)
+        kick_drift_part(law, g, p, w, part, n_parts, finish, start_next, accumulate, do_drift,
+                        widen)
+    status, take = drift_status(g, p, w, n_parts, do_drift)
+    if take and not widen:  # the rebuild criterion's ranges, on the steps that need them
+        for part in prange(n_parts):
+            widen_part(g, p, w, part, n_parts)
+    if take or widen:
+        take_ranges(g, w, n_parts)
+    return status

@@ -116,6 +116,100 @@ def test_a_block_falling_onto_a_resting_layer_is_caught_by_the_band_unions():
     assert touched, "the layers never met: the test tested nothing"
 
 
+def _windows_half_range(band_range, has_fixed, window):
+    """The rebuild criterion's half range by its definition: the largest of the displacement
+    boxes of every `window` consecutive non-empty bands (the base disks' 0 in band 0)."""
+    boxes = []
+    for b, (lo_x, hi_x, lo_y, hi_y) in enumerate(band_range):
+        if b == 0 and has_fixed:
+            lo_x, hi_x, lo_y, hi_y = min(lo_x, 0), max(hi_x, 0), min(lo_y, 0), max(hi_y, 0)
+        if lo_x <= hi_x:
+            boxes.append((lo_x, hi_x, lo_y, hi_y))
+    best = (0.0, 0.0)
+    for k in range(len(boxes)):
+        win = boxes[max(0, k - window + 1):k + 1]
+        hx = 0.5 * (max(b[1] for b in win) - min(b[0] for b in win))
+        hy = 0.5 * (max(b[3] for b in win) - min(b[2] for b in win))
+        if hx * hx + hy * hy > best[0] ** 2 + best[1] ** 2:
+            best = (hx, hy)
+    return best
+
+
+@pytest.mark.parametrize("has_fixed", [False, True])
+@pytest.mark.parametrize("seed", range(6))
+def test_rebuild_range_is_the_worst_window_of_non_empty_bands(seed, has_fixed):
+    """`rebuild_range` against its definition, on random ranges with empty bands between
+    (which a window skips) and bands whose displacements all lie on one side of 0."""
+    from sim.kernels.integrate import BAND_WINDOW, rebuild_range
+
+    rng = np.random.default_rng(seed)
+    n = 30
+    lo = rng.normal(size=(n, 2)) * rng.uniform(0.1, 3.0)
+    band_range = np.empty((n, 4))
+    band_range[:, 0], band_range[:, 2] = lo[:, 0], lo[:, 1]
+    band_range[:, 1] = lo[:, 0] + rng.exponential(0.2, n)
+    band_range[:, 3] = lo[:, 1] + rng.exponential(0.2, n)
+    empty = rng.random(n) < 0.4
+    band_range[empty] = (np.inf, -np.inf, np.inf, -np.inf)
+    got = np.zeros(2)
+    rebuild_range(band_range, has_fixed, got)
+    want = _windows_half_range(band_range, has_fixed, BAND_WINDOW)
+    np.testing.assert_array_equal(got, want)
+    assert BAND_WINDOW >= 2 and got[0] > 0  # not vacuous: windows span several bands
+    two = _windows_half_range(band_range, has_fixed, 2)
+    assert got[0] ** 2 + got[1] ** 2 >= two[0] ** 2 + two[1] ** 2
+
+
+@pytest.mark.parametrize("sections", [{}, {"parallel": {"threads": 2}},
+                                      {"neighbor": {"rebuild_criterion": "global"}}],
+                         ids=["serial", "threads", "global"])
+def test_the_bound_of_the_half_range_holds_at_every_step(sections):
+    """The displacement ranges are taken only on steps where the bound (the last half range
+    taken plus the largest steps since) reaches skin / 2: at every step the true half range
+    (computed here from the positions, by the definition) is at most the bound, and below the
+    limit whenever the list was not rebuilt; and the ranges were skipped on some steps and
+    taken on others."""
+    from sim.kernels.integrate import BAND_WINDOW
+
+    eng = Engine(scene_from_dict(small_scene_data(protocol={"beta_deg": 30.0}, **sections)))
+    eng.advance(600)
+    eng.tilt()
+    eng.advance(200)
+    s, m, L = eng.state, eng.state.n_mobile, eng.scene.chute.length
+    half_skin = 0.5 * eng.scene.neighbor.skin
+    window = BAND_WINDOW if eng.scene.neighbor.rebuild_criterion == "local" else 1
+    taken = skipped = rebuilt = 0
+    for _ in range(400):
+        r0 = eng.rebuilds
+        eng.advance(1)  # one drift, then the forces and the closing kick
+        dx = s.x[:m] + s.image_x[:m] * L - eng._x_ref
+        dy = s.y[:m] - eng._y_ref
+        bands = np.full((eng._band_range.shape[0], 4), [np.inf, -np.inf, np.inf, -np.inf])
+        for b in np.unique(eng._band_ref):
+            sel = eng._band_ref == b
+            bands[b] = dx[sel].min(), dx[sel].max(), dy[sel].min(), dy[sel].max()
+        true = np.hypot(*_windows_half_range(bands, s.n > m, window))
+        assert true <= eng._disp_bound[0] * (1 + 1e-12) + 1e-15
+        assert true <= half_skin  # (after a rebuild: 0, or one drift after a re-sort's)
+        rebuilt += eng.rebuilds > r0
+        if eng._disp_bound[0] == np.hypot(*eng._disp_range) and eng.rebuilds == r0:
+            taken += 1
+        else:
+            skipped += 1
+    assert rebuilt > 3 and taken > 3 and skipped > 3, (rebuilt, taken, skipped)
+
+
+def test_the_bands_are_the_largest_contact_distance_and_two_skins_over_the_window():
+    """The proof of `rebuild_range` needs BAND_WINDOW - 1 bands to span rc_max + 2 skin."""
+    from sim.kernels.integrate import BAND_WINDOW
+
+    eng = Engine(scene_from_dict(small_scene_data(grains={"n_large": 10, "d_large": 3.0},
+                                                  chute={"height": 80.0})))
+    rc_max = 2 * eng.state.radius.max()
+    h = 1.0 / eng._inv_band_h
+    assert h == pytest.approx((rc_max + 2 * eng.scene.neighbor.skin) / (BAND_WINDOW - 1))
+
+
 def test_local_criterion_rebuilds_less_often_than_the_global_one():
     counts = {}
     for criterion in ("local", "global"):

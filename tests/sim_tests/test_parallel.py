@@ -158,3 +158,26 @@ def test_grains_shared_by_two_threads_are_exactly_the_marked_ones(threads, secti
     np.testing.assert_array_equal(eng._defer_base, ends[part])
     # the shares hold (nearly) equal numbers of slots
     assert np.diff(start[part]).min() > 0.5 * start[-1] / threads
+
+@pytest.mark.parametrize("sections", [{}, {"contact": {"rotation": False}}],
+                         ids=["rotation", "no-rotation"])
+@pytest.mark.parametrize("threads", [2, 3])
+def test_each_threads_force_buffer_has_cache_lines_of_its_own(threads, sections):
+    """Rows of the force buffers start on a cache line and are whole lines long, also after
+    a checkpoint is restored (in place), so no two threads write the same line."""
+    from sim.kernels.layout import CACHE_LINE, line_aligned_zeros
+
+    eng = _engine(threads, **sections)
+    restored = _engine(threads, **sections)
+    restored.restore_state(*eng.checkpoint_state())
+    for e in (eng, restored):
+        bufs = e._bufs
+        assert bufs.shape[0] == threads and bufs.flags.c_contiguous
+        assert bufs.strides[0] % CACHE_LINE == 0
+        for t in range(threads):
+            assert bufs[t].ctypes.data % CACHE_LINE == 0, t
+    for shape in [(3,), (2, 5), (4, 9)]:  # any size, and other element types
+        for dtype in (np.float64, np.uint8, np.int32):
+            a = line_aligned_zeros(shape, dtype)
+            assert a.shape == shape and a.dtype == dtype and a.flags.c_contiguous
+            assert a.ctypes.data % CACHE_LINE == 0 and not a.any()

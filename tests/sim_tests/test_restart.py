@@ -140,6 +140,75 @@ def test_a_checkpoint_of_another_skin_is_refused():
         Engine(_scene()).restore_state(arrays, scalars)
 
 
+@pytest.mark.parametrize("sections,key", [
+    ({"neighbor": {"skin": 0.301}}, "engine._inv_band_h"),
+    ({"protocol": {"damping_velocity": "predicted"}}, "engine._predict"),
+    ({"parallel": {"threads": 2}}, "engine.n_threads")])
+def test_a_checkpoint_of_another_scene_with_arrays_of_the_same_sizes_is_refused(sections, key):
+    """A scene that changes no array's size (a skin keeping the band count, the kind of
+    damping velocity, the threads) but how the engine reads them: refused, naming the value
+    (taken, its value would silently replace the scene's)."""
+    other = Engine(_scene(**sections))
+    arrays, scalars = other.checkpoint_state()
+    eng = Engine(_scene())
+    have = eng.checkpoint_state()[0]
+    if key != "engine.n_threads":  # not vacuous: only the value tells the scenes apart
+        assert all(arrays[k].shape == v.shape for k, v in have.items())
+    with pytest.raises(ValueError, match=rf"{key} is .*this scene's is"):
+        eng.restore_state(arrays, scalars)
+    assert eng.checkpoint_state()[1][key] != scalars[key]  # nothing was restored
+
+
+def _as_older_bands(eng, arrays, scalars):
+    """A checkpoint as software with bands 1.5x as high would have written it."""
+    arrays, scalars = dict(arrays), dict(scalars)
+    n_bands = max(2, eng._band_range.shape[0] * 2 // 3)
+    arrays["engine._band_range"] = np.zeros((n_bands, 4))
+    arrays["engine._band_parts"] = np.zeros((eng._band_parts.shape[0], n_bands, 4))
+    scalars["engine._inv_band_h"] = eng._inv_band_h / 1.5
+    arrays["engine._band_ref"] = (arrays["engine._band_ref"] // 2).astype(np.int32)
+    return arrays, scalars
+
+
+def test_a_resumed_run_takes_a_checkpoint_cut_into_other_bands_and_lists_every_contact():
+    """A run resumed across a software change that cut the flow into other rebuild bands:
+    its own scene's checkpoint (same_scene) is taken with this engine's bands, each grain's
+    band recomputed from its height at the build; the raw restore still refuses it. Every
+    contact stays listed as the flow goes on (the displacement ranges restart from the
+    restored positions)."""
+    from sim.kernels.neighbors import brute_force_pairs
+
+    a = Engine(_scene(protocol={"beta_deg": 30.0}))
+    a.advance(500)
+    a.tilt()
+    a.advance(300)
+    arrays, scalars = _as_older_bands(a, *a.checkpoint_state())
+    b = Engine(_scene(protocol={"beta_deg": 30.0}))
+    with pytest.raises(ValueError, match=r"engine._band_range has shape"):
+        b.restore_state(arrays, scalars)
+    b.restore_state(arrays, scalars, same_scene=True)
+    assert b._inv_band_h == a._inv_band_h and b._band_range.shape == a._band_range.shape
+    top = b._band_range.shape[0] - 1
+    np.testing.assert_array_equal(
+        b._band_ref, np.clip((b._y_ref * b._inv_band_h).astype(np.int64), 0, top))
+    np.testing.assert_array_equal(b.state.x, a.state.x)
+    rebuilds = b.rebuilds
+    s = b.state
+    for _ in range(100):
+        b.advance(4)
+        n = int(b._n_pairs[0])
+        listed = {(int(min(i, j)), int(max(i, j))) for i, j in zip(b._pair_i[:n], b._pair_j[:n])}
+        assert set(brute_force_pairs(s.x, s.y, s.radius, s.n_mobile, b.scene.chute.length,
+                                     0.0)) <= listed
+    assert b.rebuilds > rebuilds
+    # the same engine, restored from its own checkpoint, continues as before (no bands cut)
+    c = Engine(_scene(protocol={"beta_deg": 30.0}))
+    c.restore_state(*a.checkpoint_state(), same_scene=True)
+    a.advance(50)
+    c.advance(50)
+    np.testing.assert_array_equal(a.state.x, c.state.x)
+
+
 def test_a_checkpoint_with_grown_pair_buffers_restores():
     """The pair list's buffers may have grown in the engine that wrote the checkpoint."""
     eng = Engine(_scene())

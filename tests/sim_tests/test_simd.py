@@ -161,17 +161,19 @@ def test_the_plain_drift_is_vectorised(loop):
 
 def _drift_both_ways(eng: Engine):
     """The drift of every mobile grain by the plain path (`drift_range`) and by the careful
-    loop, each on its own copy of the state: (status, bad, x, y, vy, band ranges) of each."""
+    loop, each on its own copy of the state: (status, bad, x, y, vy, the band ranges after
+    the move, the largest squared step) of each."""
     from sim.kernels import integrate
 
     out = []
     for fn in (integrate.drift_range, integrate.drift_careful):
         g = eng._grains()
         g = g._replace(**{k: getattr(g, k).copy() for k in ("x", "y", "vy", "vdy")})
+        status, bad, step2 = fn(g, 0, g.n_mobile, eng._params())
         bands = eng._work().band_range.copy()
         integrate.reset_bands(bands)
-        status, bad = fn(g, 0, g.n_mobile, eng._params(), bands)
-        out.append((status, bad, g.x, g.y, g.vy, bands))
+        integrate.widen_bands(g, 0, g.n_mobile, eng._params(), bands)
+        out.append((status, bad, g.x, g.y, g.vy, bands, np.array([step2])))
     return out
 
 
@@ -179,7 +181,11 @@ def test_the_plain_and_the_careful_drift_give_the_same_bits():
     from sim.kernels import integrate
 
     eng = _engine(True)
-    assert not integrate.needs_care(eng._grains(), 0, eng.state.n_mobile, eng._params())
+    care, step2 = integrate.needs_care(eng._grains(), 0, eng.state.n_mobile, eng._params())
+    assert not care
+    m, dt = eng.state.n_mobile, eng._params().dt
+    want = ((dt * eng.state.vx[:m]) ** 2 + (dt * eng.state.vy[:m]) ** 2).max()
+    assert step2 == want > 0  # the largest squared step, exactly (through its bits)
     (s1, b1, *plain), (s2, b2, *careful) = _drift_both_ways(eng)
     assert (s1, b1) == (s2, b2) == (0, -1)
     for a, b in zip(plain, careful):
@@ -204,8 +210,11 @@ def test_a_grain_needing_care_takes_the_careful_path(case):
         g.vy[k] = -0.05 / p.dt * g.radius[k]
     else:
         g.vx[k] = 0.2 / p.dt * g.radius[k]
-    assert integrate.needs_care(g, 0, s.n_mobile, p)
+    assert integrate.needs_care(g, 0, s.n_mobile, p)[0]
     (s1, b1, *plain), (s2, b2, *careful) = _drift_both_ways(eng)
+    if case != "not finite":  # the careful loop's largest step is the plain test's
+        assert plain[-1][0] == careful[-1][0] > 0
+    plain, careful = plain[:-1], careful[:-1]
     expected = {"above the wall": OK, "not finite": NONFINITE, "below the base": BELOW_BASE,
                 "too fast": TOO_FAST}[case]
     assert s1 == s2 == expected and b1 == b2 == (-1 if expected == OK else k)
