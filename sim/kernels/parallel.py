@@ -35,7 +35,7 @@ from sim.kernels.forces import add_deferred, buffer_parts, deep_pair, row_forces
 from sim.kernels.integrate import (drift_status, kick_drift_part, take_ranges, widen_part,
                                    will_widen)
 from sim.kernels.neighbors import search_columns, sort_into_cells
-from sim.kernels.rows import fill_rows, order_rows, orient_pairs, pad_rows
+from sim.kernels.rows import fill_slots, order_rows, orient_pairs, place_pairs
 
 
 @helper
@@ -106,9 +106,10 @@ def build_pairs_parallel(law, g, pairs, rows, cells, split, p):
     part, touch, mask, flags = split.part, split.touch, split.mask, split.chunk_flags
     base = split.defer_base
     n_grains = g.x.size
-    for t in prange(threads):  # slab t's pairs (anywhere in the layout), share t's padding
-        fill_rows(pairs, rows, chunk[t], chunk[t + 1])
-        pad_rows(g, rows, part[t], part[t + 1])
+    for t in prange(threads):  # slab t's pairs (anywhere in the layout)
+        place_pairs(pairs, rows, chunk[t], chunk[t + 1])
+    for t in prange(threads):  # share t's slots (after every pair is placed)
+        fill_slots(g, pairs, rows, part[t], part[t + 1])
     for t in prange(threads):  # (after every slot is written)
         touch_grains(g, rows, part[t], part[t + 1], touch[t])
     for t in prange(threads):

@@ -23,8 +23,8 @@ row and the rows in grain order; 1.03 with both):
 
 Everything here is a function of the pair list and the radii alone, in a fixed order, so the
 layout, and with it the forces, do not depend on the number of threads (the threaded build
-shares out only the passes whose result does not depend on the split: `fill_rows`,
-`pad_rows`).
+shares out only the passes whose result does not depend on the split: `place_pairs`,
+`fill_slots`).
 """
 
 import numpy as np
@@ -55,12 +55,12 @@ def build_rows(g, pairs, rows, n_pairs):
     """Lay out pairs 0 <= k < n_pairs as rows (module docstring); returns the number of
     slots the layout needs, which may exceed the arrays (then nothing past them is stored,
     and the caller grows them and builds again). The threaded build runs the same passes
-    with `fill_rows` and `pad_rows` shared out."""
+    with `place_pairs` and `fill_slots` shared out."""
     orient_pairs(g, pairs, rows, n_pairs)
     slots = order_rows(g, rows)
     if slots <= rows.j.size:
-        fill_rows(pairs, rows, 0, n_pairs)
-        pad_rows(g, rows, 0, rows.start.size - 1)
+        place_pairs(pairs, rows, 0, n_pairs)
+        fill_slots(g, pairs, rows, 0, rows.start.size - 1)
     return slots
 
 
@@ -137,45 +137,54 @@ def order_rows(g, rows):
 
 
 @helper
-def fill_rows(pairs, rows, k0, k1):
-    """Copy pairs k0 <= k < k1 into their slots (each slot is written by one pair: threads
-    may fill disjoint ranges at once)."""
+def place_pairs(pairs, rows, k0, k1):
+    """rows.pair of the slots of pairs k0 <= k < k1 (each slot is written by one pair:
+    threads may place disjoint ranges at once)."""
     r = rows
     lanes = np.uint64(ROW_LANES)
-    # unsigned indices: no negative-index test on each access (37 -> 27 us, base flow)
+    # unsigned indices: no negative-index test on each access
     for k in range(np.uint64(k0), np.uint64(k1)):
-        a = pairs.i[k]
-        b = pairs.j[k]
-        flip = r.flip[k]
-        row = b if flip else a
-        s = np.uint64(r.place[row]) + np.uint64(r.rank[k]) * lanes
-        r.j[s] = a if flip else b
-        r.shift[s] = -pairs.shift[k] if flip else pairs.shift[k]
-        r.rc2[s] = pairs.rc2[k]
-        # R_row / (R_a + R_b): the contact point's fraction of r from the row's grain (seen
-        # from b it is what the law takes as b's lever arm, r - frac r, divided by r)
-        r.frac[s] = 1.0 - pairs.frac[k] if flip else pairs.frac[k]
-        for q in range(np.uint64(0), np.uint64(r.c.shape[0])):
-            r.c[q, s] = pairs.c[q, k]
-        r.pair[s] = k
+        row = pairs.j[k] if r.flip[k] else pairs.i[k]
+        r.pair[np.uint64(r.place[row]) + np.uint64(r.rank[k]) * lanes] = k
 
 
 @helper
-def pad_rows(g, rows, c0, c1):
-    """The padding of chunks c0 <= c < c1: inert slots (never in contact, zero terms)."""
+def fill_slots(g, pairs, rows, c0, c1):
+    """The slots of chunks c0 <= c < c1, in memory order, from the pairs `place_pairs` put
+    there: the partner, the shift seen from the row's grain, the constants; past a row's
+    pairs, inert padding (never in contact, zero terms). Reading the pair list where it
+    lies and writing the slots in order costs less than the other way round, one cache
+    line a slot and array (base flow, 6,600 pairs: 35 -> 28 us with the padding)."""
     r = rows
-    m = g.n_mobile
-    for c in range(c0, c1):
-        length = (r.start[c + 1] - r.start[c]) // ROW_LANES
-        for lane in range(c * ROW_LANES, (c + 1) * ROW_LANES):
-            a = r.grain[lane]
-            held = r.load[a] if lane < m else 0
-            for q in range(held, length):
-                s = r.start[c] + q * ROW_LANES + lane % ROW_LANES
-                r.j[s] = a
-                r.shift[s] = 0.0
-                r.rc2[s] = 0.0
-                r.frac[s] = 0.0
-                for q2 in range(r.c.shape[0]):
-                    r.c[q2, s] = 0.0
-                r.pair[s] = 0
+    m = np.uint64(g.n_mobile)
+    lanes = np.uint64(ROW_LANES)
+    n_c = r.c.shape[0]
+    for c in range(np.uint64(c0), np.uint64(c1)):
+        s0 = np.uint64(r.start[c])
+        length = (np.uint64(r.start[c + 1]) - s0) // lanes
+        for lane in range(lanes):
+            a = r.grain[c * lanes + lane]
+            held = np.uint64(r.load[a]) if c * lanes + lane < m else np.uint64(0)
+            for q in range(length):
+                s = s0 + q * lanes + lane
+                if q < held:
+                    k = np.uint64(r.pair[s])
+                    b = pairs.j[k]
+                    flip = b == a  # the pair sits in its second grain's row
+                    r.j[s] = pairs.i[k] if flip else b
+                    r.shift[s] = -pairs.shift[k] if flip else pairs.shift[k]
+                    r.rc2[s] = pairs.rc2[k]
+                    # R_row / (R_i + R_j): the contact point's fraction of r from the row's
+                    # grain (seen from j it is what the law takes as j's lever arm, r - frac
+                    # r, divided by r)
+                    r.frac[s] = 1.0 - pairs.frac[k] if flip else pairs.frac[k]
+                    for q2 in range(n_c):
+                        r.c[q2, s] = pairs.c[q2, k]
+                else:
+                    r.j[s] = a
+                    r.shift[s] = 0.0
+                    r.rc2[s] = 0.0
+                    r.frac[s] = 0.0
+                    for q2 in range(n_c):
+                        r.c[q2, s] = 0.0
+                    r.pair[s] = 0
