@@ -124,9 +124,9 @@ class Engine:
         parts = max(min(int(scene.parallel.threads), MAX_THREADS), 1)
         self._band_parts = np.zeros((parts, n_bands, 4))  # one a thread
         self._block_status = np.zeros((parts, 2), np.int64)
-        self._part_step = np.zeros(parts)  # each thread's largest step in the drift
+        self._part_step = np.zeros((parts, 2))  # each thread's largest moves in the drift
         # a bound on the half range since the build (+inf: the next drift takes the ranges)
-        # and the last drift's largest step (sim.kernels.integrate.drift_status)
+        # and what the last drift added to it (sim.kernels.integrate.drift_status)
         self._disp_bound = np.array([np.inf, 0.0])
         self._grain_area = np.pi * self.state.radius ** 2  # for the area-fraction profile
         # velocities the damping forces see (sim.kernels.integrate); 0 for base disks

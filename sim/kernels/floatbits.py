@@ -1,10 +1,11 @@
 """A double's bits as an integer, and back: an order-preserving key for non-negative doubles.
 
-The drift takes the largest step of its grains (`sim.kernels.integrate.needs_care`) in the
-same vectorised loop that tests them. LLVM does not vectorise a maximum of doubles there
-(Numba's ``max`` of floats, and its NaN rules), but it does one of 64-bit integers; for
-non-negative doubles the integers of their bits are in the same order as the doubles, so the
-maximum of the bits is the bits of the maximum, exactly. Numba has no scalar bit cast of its
+The drift takes the largest moves of its grains along x and y
+(`sim.kernels.integrate.needs_care`) in the same vectorised loop that tests them. LLVM does
+not vectorise a maximum of doubles there (Numba's ``max`` of floats, and its NaN rules), but
+it does one of 64-bit integers; for non-negative doubles the integers of their bits are in
+the same order as the doubles, so the maximum of the bits is the bits of the maximum,
+exactly. Numba has no scalar bit cast of its
 own; these are LLVM's ``bitcast`` as Numba intrinsics.
 """
 

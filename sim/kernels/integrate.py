@@ -262,38 +262,39 @@ def rebuild_range(band_range, has_fixed, disp_range):
 
 # The drift of a grain block, in two loops. A first loop with no branch and no store, which
 # LLVM vectorises, asks whether any grain needs the careful path (a non-finite or too long
-# step, the top wall, the base) and takes the largest step; nearly always none does, and a
+# step, the top wall, the base) and takes the largest moves; nearly always none does, and a
 # second vectorised loop moves them. Otherwise the careful loop does it grain by grain.
 # Every one is compiled without contraction (as the kicks: whether LLVM fuses x + dt v
 # into an FMA must not depend on which loop ran), so the paths give the same bits.
 # Measured on the base scene (2,020 grains, one thread): 9.7 ns a grain as one branchy
 # loop, of which the bands 4.4. The displacement ranges of the rebuild criterion are not
-# taken here but only on the steps whose largest steps could have brought them to the
+# taken here but only on the steps whose largest moves could have brought them to the
 # limit (`drift_status`, `widen_part`).
 @helper
 def drift_range(g, a0, a1, p):
     """x += dt v for grains a0 <= i < a1, with the top wall and the checks: returns (status,
-    first bad grain or -1, the largest squared step |dt v|**2 of a grain)."""
-    care, step2 = needs_care(g, a0, a1, p)
+    first bad grain or -1, the largest squared move of a grain along x, and along y)."""
+    care, move_x2, move_y2 = needs_care(g, a0, a1, p)
     if care:
         return drift_careful(g, a0, a1, p)
     move(g, a0, a1, p)
-    return OK, -1, step2
+    return OK, -1, move_x2, move_y2
 
 
 @exact_simd
 def needs_care(g, a0, a1, p):
     """Whether the step of any grain a0 <= i < a1 is not finite, longer than
     p.max_step_fraction of its radius, above the top wall or below the base (the careful
-    path's cases), computed as drift_careful does; and the largest squared step (meaningful
-    when no grain needs care: then every one is finite). The maximum is taken over the
-    steps' bits (`sim.kernels.floatbits`: in order for non-negative doubles), which LLVM
-    vectorises where it does not a maximum of doubles."""
+    path's cases), computed as drift_careful does; and the largest squared step along x and
+    along y (meaningful when no grain needs care: then every one is finite). The maxima are
+    taken over the squares' bits (`sim.kernels.floatbits`: in order for non-negative
+    doubles), which LLVM vectorises where it does not a maximum of doubles."""
     x, y, vx, vy, radius = g.x, g.y, g.vx, g.vy, g.radius
     dt, top, use_top, use_base = p.dt, p.top, p.use_top, p.use_base
     max_step_fraction = p.max_step_fraction
     care = False
-    longest = np.int64(0)
+    longest_x = np.int64(0)
+    longest_y = np.int64(0)
     for i in range(np.uint64(a0), np.uint64(a1)):
         sx = dt * vx[i]
         sy = dt * vy[i]
@@ -305,8 +306,9 @@ def needs_care(g, a0, a1, p):
         plain = ((xi - xi == 0.0) & (yi - yi == 0.0) & (step2 <= lim * lim)
                  & ((not use_top) | (yi <= top - radius[i])) & ((not use_base) | (yi >= 0.0)))
         care |= not plain
-        longest = max(longest, float_bits(step2))
-    return care, bits_float(longest)
+        longest_x = max(longest_x, float_bits(sx * sx))
+        longest_y = max(longest_y, float_bits(sy * sy))
+    return care, bits_float(longest_x), bits_float(longest_y)
 
 
 @exact_simd
@@ -355,15 +357,16 @@ def widen_bands(g, a0, a1, p, band_range):
 
 @exact_helper
 def drift_careful(g, a0, a1, p):
-    """`drift_range` grain by grain, for a block where some grain needs care. (A step the
-    top wall reflects ends nearer its start than dt |v|: the largest squared step still
-    bounds every grain's move.)"""
+    """`drift_range` grain by grain, for a block where some grain needs care. The move along
+    y is the grain's own, y after minus y before: the top wall's reflection can make it
+    longer than dt |v_y| (a grain that starts above its ceiling)."""
     x, y, vx, vy, vdy, radius = g.x, g.y, g.vx, g.vy, g.vdy, g.radius
     dt, top, use_top, use_base = p.dt, p.top, p.use_top, p.use_base
     max_step_fraction, predict = p.max_step_fraction, p.predict
     status = OK
     bad = -1
-    longest = 0.0
+    longest_x = 0.0
+    longest_y = 0.0
     for i in range(np.uint64(a0), np.uint64(a1)):  # unsigned, as in the kicks
         sx = dt * vx[i]
         sy = dt * vy[i]
@@ -376,7 +379,6 @@ def drift_careful(g, a0, a1, p):
             continue
         lim = max_step_fraction * radius[i]
         step2 = sx * sx + sy * sy
-        longest = max(longest, step2)
         if step2 > lim * lim and status == OK:
             status = TOO_FAST
             bad = np.int64(i)
@@ -391,9 +393,11 @@ def drift_careful(g, a0, a1, p):
         if use_base and yi < 0.0 and status == OK:
             status = BELOW_BASE
             bad = np.int64(i)
+        longest_x = max(longest_x, sx * sx)
+        longest_y = max(longest_y, max(sy * sy, (yi - y[i]) * (yi - y[i])))
         x[i] = xi
         y[i] = yi
-    return status, bad, longest
+    return status, bad, longest_x, longest_y
 
 
 @inline
@@ -408,12 +412,12 @@ def kick_drift_part(law, g, p, w, part, n_parts, finish, start_next, accumulate,
                     widen):
     """Part ``part`` of ``n_parts`` (a run of whole grain blocks): the kicks (and profile
     sums), then (do_drift) the drift, with its status and first bad grain in
-    w.block_status[part] and its largest squared step in w.part_step[part], and (widen)
+    w.block_status[part] and its largest squared moves in w.part_step[part], and (widen)
     its displacement ranges in w.band_parts[part]. A long part goes SWEEP_BLOCKS blocks at
     a time, each kicked then drifted (and its ranges widened) while its arrays are in the
     cache (each grain's kick and drift read only its own data, so the order is free)."""
     b0, b1 = part_blocks(w, part, n_parts)
-    status, bad, longest = OK, -1, 0.0
+    status, bad, longest_x, longest_y = OK, -1, 0.0, 0.0
     bands = w.band_parts[part]
     if widen:
         reset_bands(bands)
@@ -442,23 +446,27 @@ def kick_drift_part(law, g, p, w, part, n_parts, finish, start_next, accumulate,
                 else:
                     both_kicks(law, g, a0, a1, p, False)
         if do_drift:
-            sweep_status, sweep_bad, sweep_step2 = drift_range(g, a0, a1, p)
+            sweep_status, sweep_bad, sweep_x2, sweep_y2 = drift_range(g, a0, a1, p)
             if status == OK and sweep_status != OK:  # the first bad grain in index order
                 status, bad = sweep_status, sweep_bad
-            longest = max(longest, sweep_step2)
+            longest_x = max(longest_x, sweep_x2)
+            longest_y = max(longest_y, sweep_y2)
             if widen:
                 widen_bands(g, a0, a1, p, bands)
     w.block_status[part, 0] = status
     w.block_status[part, 1] = bad
-    w.part_step[part] = longest
+    w.part_step[part, 0] = longest_x
+    w.part_step[part, 1] = longest_y
 
 
 # The rebuild criterion's displacement ranges are taken only when they could have reached
-# the limit. Between two evaluations the half range |(hx, hy)| of any window's
-# displacements grows by at most the largest step of a grain in each step (a range's ends
-# move by at most that much), so w.disp_bound[0], the last evaluated half range plus the
-# largest steps since, bounds it from above; while the bound stays within skin / 2 the list
-# is valid, as an evaluation would have said. The evaluation itself is that of every step
+# the limit. In a step, a window's half range hx along x grows by at most the largest move
+# of a grain along x (a range's ends move by at most that much), hy by the largest along y,
+# so |(hx, hy)| by at most the hypotenuse of the two (not by the largest move alone: the
+# fastest grains along x and along y may be two grains). w.disp_bound[0], the last evaluated
+# half range plus those hypotenuses since (and the rounding of x + dt v, `ROUNDING`), bounds
+# it from above; while the bound stays within skin / 2 the list is valid, as an evaluation
+# would have said. The evaluation itself is that of every step
 # before (the same ranges, minima and maxima exact in any order), on the steps where the
 # bound reaches the limit: the rebuilds fall on the same steps, bit for bit. Measured on
 # the developed base flows (3000 steps): the ranges taken on 18 % of the steps with
@@ -473,22 +481,29 @@ def will_widen(p, w, do_drift):
     return do_drift and w.disp_bound[0] + 2.0 * w.disp_bound[1] > 0.5 * p.skin
 
 
+# A move x + dt v - x differs from dt v by up to half an ulp of x, and a bound made of the
+# steps must allow for it (positions stay within the period and the height, plus a skin).
+ROUNDING = 2.0 ** -52
+
+
 @helper
 def drift_status(g, p, w, n_parts, do_drift):
     """After all parts: the first bad grain (lowest index, as one loop over all grains
     would find it) into w.diag, and the bound on the displacements' half range grown by the
-    step's largest move; returns (the drift status, whether the ranges must be taken)."""
+    step's largest moves; returns (the drift status, whether the ranges must be taken)."""
     if not do_drift:
         return OK, False
     status = OK
-    longest = 0.0
+    longest_x = 0.0
+    longest_y = 0.0
     for b in range(n_parts):
         if status == OK and w.block_status[b, 0] != OK:
             status = w.block_status[b, 0]
             w.diag[DIAG_GRAIN] = w.block_status[b, 1]
-        longest = max(longest, w.part_step[b])
-    w.disp_bound[1] = math.sqrt(longest)
-    w.disp_bound[0] += w.disp_bound[1]
+        longest_x = max(longest_x, w.part_step[b, 0])
+        longest_y = max(longest_y, w.part_step[b, 1])
+    w.disp_bound[1] = math.sqrt(longest_x + longest_y)
+    w.disp_bound[0] += w.disp_bound[1] + ROUNDING * (p.period + p.top + 2.0 * p.skin)
     # (a hair below the limit: the bound's own rounding never hides a rebuild)
     return status, w.disp_bound[0] > 0.5 * p.skin * (1.0 - 1e-9)
 

@@ -89,10 +89,10 @@ Params = namedtuple("Params", [
 # n_profile_steps: (1,); diag: `sim.kernels.status`; stress_sums (layers, N_STRESS_SUMS),
 # base_force (2,), dissipation (3,), n_stress_steps (1,): the stress samples
 # (`sim.kernels.stress`; zero-size when the scene asks for none);
-# part_step: (threads,) each thread's largest squared step of a grain in the last drift;
-# disp_bound: (2,) an upper bound of the displacements' half range since the build (the
-# ranges are taken only when it reaches the limit: `sim.kernels.integrate.drift_status`)
-# and the last drift's largest step.
+# part_step: (threads, 2) each thread's largest squared move of a grain along x and along
+# y in the last drift; disp_bound: (2,) an upper bound of the displacements' half range
+# since the build (the ranges are taken only when it reaches the limit:
+# `sim.kernels.integrate.drift_status`) and what the last drift added to it.
 Work = namedtuple("Work", [
     "layer_sums", "band_parts", "band_range", "disp_range", "block_status", "n_profile_steps",
     "diag", "stress_sums", "base_force", "dissipation", "n_stress_steps", "part_step",

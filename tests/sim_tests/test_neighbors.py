@@ -160,6 +160,53 @@ def test_rebuild_range_is_the_worst_window_of_non_empty_bands(seed, has_fixed):
     assert got[0] ** 2 + got[1] ** 2 >= two[0] ** 2 + two[1] ** 2
 
 
+def _true_half_range(eng: Engine, window: int) -> float:
+    """The rebuild criterion's half range now, by the definition, from the positions."""
+    s, m, L = eng.state, eng.state.n_mobile, eng.scene.chute.length
+    dx = s.x[:m] + s.image_x[:m] * L - eng._x_ref
+    dy = s.y[:m] - eng._y_ref
+    bands = np.full((eng._band_range.shape[0], 4), [np.inf, -np.inf, np.inf, -np.inf])
+    for b in np.unique(eng._band_ref):
+        sel = eng._band_ref == b
+        bands[b] = dx[sel].min(), dx[sel].max(), dy[sel].min(), dy[sel].max()
+    return float(np.hypot(*_windows_half_range(bands, s.n > m, window)))
+
+
+def _free_grains(grains, **chute):
+    """Explicit grains with no gravity, no base and no re-sorting."""
+    return Engine(scene_from_dict(small_scene_data(
+        grains={"explicit": grains}, chute={"base": False, "top_wall": False, **chute},
+        protocol={"gravity": False, "settle_steps": 0}, neighbor={"sort_interval": 0})))
+
+
+def test_the_bound_holds_when_the_fastest_grains_along_x_and_y_differ():
+    """Four grains of one band moving +x, -x, +y and -y: the half range grows by
+    sqrt(2) |v| dt a step, more than the largest step; the bound must grow as fast, and the
+    list is rebuilt before the half range passes skin / 2."""
+    from sim.kernels.integrate import BAND_WINDOW
+
+    eng = _free_grains([dict(x=2.0, y=10.0, vx=1.0), dict(x=7.0, y=10.0, vx=-1.0),
+                        dict(x=12.0, y=10.0, vy=1.0), dict(x=17.0, y=10.0, vy=-1.0)])
+    half_skin = 0.5 * eng.scene.neighbor.skin
+    for _ in range(400):
+        eng.advance(1)
+        true = _true_half_range(eng, BAND_WINDOW)
+        assert true <= eng._disp_bound[0] * (1 + 1e-12) + 1e-15
+        assert true <= half_skin
+    assert eng.rebuilds > 3
+
+
+def test_a_grain_starting_above_the_top_wall_is_reflected_and_its_contact_listed():
+    """A grain whose centre starts above its ceiling (top - R) is moved back below it by
+    more than its step; the bound must count that move, so the contact it makes is listed."""
+    eng = _free_grains([dict(x=5.0, y=40.0), dict(x=5.0, y=38.2), dict(x=12.0, y=2.0)],
+                       top_wall=True, height=40.0)
+    for _ in range(20):
+        eng.advance(1)
+        assert _contacts(eng) <= _engine_pairs(eng)
+    assert (0, 1) in _contacts(eng) or eng.state.vy[0] < 0 < eng.state.vy[1]
+
+
 @pytest.mark.parametrize("sections", [{}, {"parallel": {"threads": 2}},
                                       {"neighbor": {"rebuild_criterion": "global"}}],
                          ids=["serial", "threads", "global"])
@@ -175,20 +222,13 @@ def test_the_bound_of_the_half_range_holds_at_every_step(sections):
     eng.advance(600)
     eng.tilt()
     eng.advance(200)
-    s, m, L = eng.state, eng.state.n_mobile, eng.scene.chute.length
     half_skin = 0.5 * eng.scene.neighbor.skin
     window = BAND_WINDOW if eng.scene.neighbor.rebuild_criterion == "local" else 1
     taken = skipped = rebuilt = 0
     for _ in range(400):
         r0 = eng.rebuilds
         eng.advance(1)  # one drift, then the forces and the closing kick
-        dx = s.x[:m] + s.image_x[:m] * L - eng._x_ref
-        dy = s.y[:m] - eng._y_ref
-        bands = np.full((eng._band_range.shape[0], 4), [np.inf, -np.inf, np.inf, -np.inf])
-        for b in np.unique(eng._band_ref):
-            sel = eng._band_ref == b
-            bands[b] = dx[sel].min(), dx[sel].max(), dy[sel].min(), dy[sel].max()
-        true = np.hypot(*_windows_half_range(bands, s.n > m, window))
+        true = _true_half_range(eng, window)
         assert true <= eng._disp_bound[0] * (1 + 1e-12) + 1e-15
         assert true <= half_skin  # (after a rebuild: 0, or one drift after a re-sort's)
         rebuilt += eng.rebuilds > r0

@@ -82,6 +82,29 @@ def _interrupt(tmp_path, scene, step, *, every=2, direct=False) -> Path:
 # --- the engine's state ----------------------------------------------------------------
 
 
+def test_a_restore_between_builds_rebuilds_where_the_run_would_have():
+    """A restore takes the rebuild criterion's ranges afresh at its first step (the bound
+    on them is not kept); the run must still rebuild on the steps it would have. Four grains
+    whose half range grows faster than the largest step (moving +x, -x, +y, -y): a bound
+    that lagged the half range would leave the uninterrupted run unrebuilt where the
+    restored one rebuilds."""
+    grains = [dict(x=19.9, y=10.0, vx=1.0), dict(x=7.0, y=10.0, vx=-1.0),
+              dict(x=12.0, y=10.0, vy=1.0), dict(x=3.0, y=10.0, vy=-1.0)]
+    scene = _scene(grains={"explicit": grains}, chute={"base": False, "top_wall": False},
+                   protocol={"gravity": False, "settle_steps": 0}, neighbor={"sort_interval": 0})
+    a = Engine(scene)
+    a.advance(120)
+    arrays, scalars = a.checkpoint_state()
+    b = Engine(scene)
+    b.restore_state(arrays, json.loads(json.dumps(scalars)))
+    built = a.rebuilds
+    for eng in (a, b):
+        eng.advance(180)
+    assert a.rebuilds > built  # a build falls after the restore
+    assert a.state.x.tobytes() == b.state.x.tobytes()
+    assert a.state.y.tobytes() == b.state.y.tobytes()
+
+
 @pytest.mark.parametrize("rotation", [True, False])
 def test_engine_state_restores_bit_for_bit(rotation):
     scene = _scene(contact={"rotation": rotation})

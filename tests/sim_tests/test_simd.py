@@ -162,18 +162,18 @@ def test_the_plain_drift_is_vectorised(loop):
 def _drift_both_ways(eng: Engine):
     """The drift of every mobile grain by the plain path (`drift_range`) and by the careful
     loop, each on its own copy of the state: (status, bad, x, y, vy, the band ranges after
-    the move, the largest squared step) of each."""
+    the move, the largest squared moves along x and y) of each."""
     from sim.kernels import integrate
 
     out = []
     for fn in (integrate.drift_range, integrate.drift_careful):
         g = eng._grains()
         g = g._replace(**{k: getattr(g, k).copy() for k in ("x", "y", "vy", "vdy")})
-        status, bad, step2 = fn(g, 0, g.n_mobile, eng._params())
+        status, bad, move_x2, move_y2 = fn(g, 0, g.n_mobile, eng._params())
         bands = eng._work().band_range.copy()
         integrate.reset_bands(bands)
         integrate.widen_bands(g, 0, g.n_mobile, eng._params(), bands)
-        out.append((status, bad, g.x, g.y, g.vy, bands, np.array([step2])))
+        out.append((status, bad, g.x, g.y, g.vy, bands, np.array([move_x2, move_y2])))
     return out
 
 
@@ -181,11 +181,13 @@ def test_the_plain_and_the_careful_drift_give_the_same_bits():
     from sim.kernels import integrate
 
     eng = _engine(True)
-    care, step2 = integrate.needs_care(eng._grains(), 0, eng.state.n_mobile, eng._params())
+    care, move_x2, move_y2 = integrate.needs_care(eng._grains(), 0, eng.state.n_mobile,
+                                                  eng._params())
     assert not care
     m, dt = eng.state.n_mobile, eng._params().dt
-    want = ((dt * eng.state.vx[:m]) ** 2 + (dt * eng.state.vy[:m]) ** 2).max()
-    assert step2 == want > 0  # the largest squared step, exactly (through its bits)
+    # the largest squared steps along x and y, exactly (through their bits)
+    assert move_x2 == ((dt * eng.state.vx[:m]) ** 2).max() > 0
+    assert move_y2 == ((dt * eng.state.vy[:m]) ** 2).max() > 0
     (s1, b1, *plain), (s2, b2, *careful) = _drift_both_ways(eng)
     assert (s1, b1) == (s2, b2) == (0, -1)
     for a, b in zip(plain, careful):
@@ -212,8 +214,8 @@ def test_a_grain_needing_care_takes_the_careful_path(case):
         g.vx[k] = 0.2 / p.dt * g.radius[k]
     assert integrate.needs_care(g, 0, s.n_mobile, p)[0]
     (s1, b1, *plain), (s2, b2, *careful) = _drift_both_ways(eng)
-    if case != "not finite":  # the careful loop's largest step is the plain test's
-        assert plain[-1][0] == careful[-1][0] > 0
+    if case != "not finite":  # the careful loop's largest moves are the plain test's
+        assert np.array_equal(plain[-1], careful[-1]) and plain[-1].min() > 0
     plain, careful = plain[:-1], careful[:-1]
     expected = {"above the wall": OK, "not finite": NONFINITE, "below the base": BELOW_BASE,
                 "too fast": TOO_FAST}[case]
