@@ -5,8 +5,8 @@ The drift takes the largest moves of its grains along x and y
 not vectorise a maximum of doubles there (Numba's ``max`` of floats, and its NaN rules), but
 it does one of 64-bit integers; for non-negative doubles the integers of their bits are in
 the same order as the doubles, so the maximum of the bits is the bits of the maximum,
-exactly. Numba has no scalar bit cast of its
-own; these are LLVM's ``bitcast`` as Numba intrinsics.
+exactly. Numba has no scalar bit cast of its own; these are LLVM's ``bitcast`` as Numba
+intrinsics.
 """
 
 from llvmlite import ir

@@ -466,11 +466,11 @@ def kick_drift_part(law, g, p, w, part, n_parts, finish, start_next, accumulate,
 # fastest grains along x and along y may be two grains). w.disp_bound[0], the last evaluated
 # half range plus those hypotenuses since (and the rounding of x + dt v, `ROUNDING`), bounds
 # it from above; while the bound stays within skin / 2 the list is valid, as an evaluation
-# would have said. The evaluation itself is that of every step
-# before (the same ranges, minima and maxima exact in any order), on the steps where the
-# bound reaches the limit: the rebuilds fall on the same steps, bit for bit. Measured on
-# the developed base flows (3000 steps): the ranges taken on 18 % of the steps with
-# rotation, 27 % without, 41 % at beta = 28, dt = 1.5e-3. Where the last step's largest
+# would have said. The evaluation itself is the one every step made before (the same
+# ranges, minima and maxima exact in any order), on the steps where the bound reaches the
+# limit: the rebuilds fall on the same steps, bit for bit. Measured on the developed base
+# flows (3000 steps): the ranges taken on about a fifth of the steps with rotation, a third
+# without, two fifths at beta = 28, dt = 1.5e-3. Where the last step's largest
 # move (w.disp_bound[1]) says this step will likely need them (`will_widen`), the drift
 # widens them as it moves each sweep, while its arrays are in the cache; otherwise, if the
 # bound does reach the limit, a pass of its own takes them (`widen_part`).

@@ -20,3 +20,12 @@ def small_scene_data(**sections) -> dict:
         "output": {"interval": 100},
     }
     return merge(base, sections)
+
+
+def free_grains_data(grains: list[dict], **chute) -> dict:
+    """Explicit grains (dicts of x, y, vx, ...) with no gravity, no base, no top wall
+    unless asked, and no re-sorting: a few grains whose moves the test sets."""
+    return small_scene_data(grains={"explicit": grains},
+                            chute={"base": False, "top_wall": False, **chute},
+                            protocol={"gravity": False, "settle_steps": 0},
+                            neighbor={"sort_interval": 0})

@@ -5,7 +5,7 @@ from __future__ import annotations
 import kernel_structs as ks
 import numpy as np
 import pytest
-from sim_scenes import small_scene_data
+from sim_scenes import free_grains_data, small_scene_data
 
 from sim.config import scene_from_dict
 from sim.engine import Engine
@@ -173,10 +173,7 @@ def _true_half_range(eng: Engine, window: int) -> float:
 
 
 def _free_grains(grains, **chute):
-    """Explicit grains with no gravity, no base and no re-sorting."""
-    return Engine(scene_from_dict(small_scene_data(
-        grains={"explicit": grains}, chute={"base": False, "top_wall": False, **chute},
-        protocol={"gravity": False, "settle_steps": 0}, neighbor={"sort_interval": 0})))
+    return Engine(scene_from_dict(free_grains_data(grains, **chute)))
 
 
 def test_the_bound_holds_when_the_fastest_grains_along_x_and_y_differ():

@@ -18,7 +18,7 @@ import netCDF4
 import numpy as np
 import pytest
 from kill_stress_module import load_kill_stress
-from sim_scenes import small_scene_data
+from sim_scenes import free_grains_data, small_scene_data
 
 from datasets.writer import OutputLock, OutputLockedError
 from sim.checkpoint import read_checkpoint, write_checkpoint
@@ -90,8 +90,7 @@ def test_a_restore_between_builds_rebuilds_where_the_run_would_have():
     restored one rebuilds."""
     grains = [dict(x=19.9, y=10.0, vx=1.0), dict(x=7.0, y=10.0, vx=-1.0),
               dict(x=12.0, y=10.0, vy=1.0), dict(x=3.0, y=10.0, vy=-1.0)]
-    scene = _scene(grains={"explicit": grains}, chute={"base": False, "top_wall": False},
-                   protocol={"gravity": False, "settle_steps": 0}, neighbor={"sort_interval": 0})
+    scene = scene_from_dict(free_grains_data(grains))
     a = Engine(scene)
     a.advance(120)
     arrays, scalars = a.checkpoint_state()
