@@ -1,4 +1,4 @@
-"""Run time against error: time step, damping-velocity variant and neighbour skin.
+"""Run time against error: time step, damping-velocity variant, neighbour skin and precision.
 
     python scripts/bench_accuracy.py [--quick] [--seeds 4] [--t-flow 20] [--out results/accuracy]
     python scripts/bench_accuracy.py --set beta=28 --variants half_step --dts 1e-3 1.5e-3
@@ -34,6 +34,10 @@ it is (the default, as in the paper's two-part leapfrog; first order in damped c
 stable to gamma dt / m < 2) or "predicted" v(t + dt/2) + dt/2 a(t) (second order in
 isolated collisions, but biased in the dense flow at dt = 1e-3 and unstable sooner). The
 skin only changes the cost (the pair list is exact either way), which the table shows.
+Precision axis (``--precisions``): "mixed" (``contact.precision``, the force loop reading
+the partners' displacements since the pair list's build and damping velocities as float32)
+at dt = 1e-3 and 2e-3 (or the --dts given) for each variant, beside the same runs in
+double precision: every reference, the two-disk ODE included, measures what it costs.
 
 Cost: CPU seconds of the thread per unit of simulated time for the base scene at that
 (dt, variant, skin), median over the seeds; the two-disk and energy rows are plotted
@@ -88,8 +92,8 @@ def _run_two(disks, t_end, dt, variant, **contact):
     return by_id(s.vx), by_id(s.vy), by_id(s.omega), eng.unwrapped_x(), by_id(s.y)
 
 
-def two_disk_errors(dts):
-    """{(variant, dt): {quantity: error}} against the ODE reference."""
+def two_disk_errors(dts, precisions=("double",)):
+    """{(variant, dt, precision): {quantity: error}} against the ODE reference."""
     head = two_disks(1.0, 1.0, speed=1.0, gap=0.0123)
     p_head = dict(gamma_n=3.0, mu=0.5, gamma_s=100.0)
     ref_h = simulate(head, 1.0, **p_head)
@@ -108,20 +112,19 @@ def two_disk_errors(dts):
     vs_ref = sliding(ref_o.vx, ref_o.vy, ref_o.omega, ref_o.x, ref_o.y)
     vt_ref = -(ref_o.vx[0] - ref_o.vx[1]) * 0 + (ref_o.vy[0] - ref_o.vy[1])
     out = {}
-    for variant in VARIANTS:
-        for dt in dts:
-            row = {}
-            try:
-                vx, *_ = _run_two(head, 1.0, dt, variant, **p_head)
-                row["restitution"] = abs((vx[1] - vx[0]) - e_ref)
-                vx, vy, w, x, y = _run_two(obl, 1.0, dt, variant, **p_obl)
-                row["sliding velocity"] = abs(sliding(vx, vy, w, x, y) - vs_ref)
-                row["tangential velocity"] = abs((vy[0] - vy[1]) - vt_ref)
-                row["spin"] = float(np.max(np.abs(w - ref_o.omega)))
-            except UnstableRunError:
-                row = {k: math.inf for k in ("restitution", "sliding velocity",
-                                             "tangential velocity", "spin")}
-            out[(variant, dt)] = row
+    for variant, dt, prec in ((v, dt, pr) for v in VARIANTS for dt in dts for pr in precisions):
+        row = {}
+        try:
+            vx, *_ = _run_two(head, 1.0, dt, variant, precision=prec, **p_head)
+            row["restitution"] = abs((vx[1] - vx[0]) - e_ref)
+            vx, vy, w, x, y = _run_two(obl, 1.0, dt, variant, precision=prec, **p_obl)
+            row["sliding velocity"] = abs(sliding(vx, vy, w, x, y) - vs_ref)
+            row["tangential velocity"] = abs((vy[0] - vy[1]) - vt_ref)
+            row["spin"] = float(np.max(np.abs(w - ref_o.omega)))
+        except UnstableRunError:
+            row = {k: math.inf for k in ("restitution", "sliding velocity",
+                                         "tangential velocity", "spin")}
+        out[(variant, dt, prec)] = row
     refs = {"restitution": e_ref, "sliding velocity": vs_ref, "tangential velocity": vt_ref,
             "spin": float(np.max(np.abs(ref_o.omega)))}
     return out, refs
@@ -148,10 +151,10 @@ def total_energy(eng: Engine) -> tuple[float, float]:
     return ke + pg + lj, ke
 
 
-def energy_drift(dt, variant, t_end):
+def energy_drift(dt, variant, t_end, precision="double"):
     data = {"name": "elastic", "seed": 5, "grains": {"n_small": 200, "n_large": 4},
             "chute": {"length": 20.0, "height": 60.0, "top_wall": False},
-            "contact": {"gamma_n": 0.0, "rotation": False},
+            "contact": {"gamma_n": 0.0, "rotation": False, "precision": precision},
             "protocol": {"settle_steps": 0, "dt": dt, "damping_velocity": variant,
                          "beta_deg": 0.0}}
     eng = Engine(scene_from_dict(data, validate=False))
@@ -195,9 +198,10 @@ def settled_state(seed: int) -> dict:
 
 
 def flow_run(state: dict, seed: int, dt: float, variant: str, skin: float, t_flow: float,
-             profile_stride: int = 1):
+             profile_stride: int = 1, precision: str = "double"):
     sc = _scene({"seed": seed, "protocol": {"settle_steps": SETTLE, "dt": dt,
                                             "damping_velocity": variant},
+                 "contact": {"precision": precision},
                  "neighbor": {"skin": skin}, "output": {"profile_stride": profile_stride}},
                 validate=False)
     eng = Engine(sc)
@@ -324,6 +328,9 @@ def main(argv=None):
                    "2.5e-4 to 2e-3)")
     p.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS),
                    help="damping-velocity variants (default both)")
+    p.add_argument("--precisions", nargs="+", choices=("double", "mixed"),
+                   default=["double", "mixed"],
+                   help="contact.precision values (mixed: at dt = 1e-3 and 2e-3, or --dts)")
     p.add_argument("--profile-strides", type=int, nargs="+", metavar="K",
                    help="output.profile_stride values to compare at the scene's own dt and "
                         "variant, on the same trajectories (default 1 2 5 10 20; 1 10 quick; "
@@ -343,13 +350,17 @@ def main(argv=None):
     dts = args.dts or ([2.5e-4, 5e-4, 7.5e-4, 1e-3, 1.5e-3, 2e-3] if not args.quick
                        else [2.5e-4, 5e-4, 1e-3, 2e-3])
     skins = ([0.1, 0.6] if not args.quick else [0.6]) if args.dts is None else []
-    configs = [(v, dt, 0.3) for v in args.variants for dt in dts] + [
-        ("predicted", 1e-3, s) for s in skins if "predicted" in args.variants]
+    configs = [(v, dt, 0.3, "double") for v in args.variants for dt in dts] + [
+        ("predicted", 1e-3, s, "double") for s in skins if "predicted" in args.variants]
+    if "mixed" in args.precisions:
+        mixed_dts = args.dts or ([1e-3] if args.quick else [1e-3, 2e-3])
+        configs += [(v, dt, 0.3, "mixed") for v in args.variants for dt in mixed_dts]
     wall0 = time.time()
 
     # 1 + 2
-    td, td_ref = two_disk_errors(sorted({c[1] for c in configs}))
-    en = {(v, dt): energy_drift(dt, v, args.t_energy) for v in args.variants for dt in dts}
+    td, td_ref = two_disk_errors(sorted({c[1] for c in configs}), sorted({c[3] for c in configs}))
+    en = {(v, dt, pr): energy_drift(dt, v, args.t_energy, pr)
+          for v, dt, pr in sorted({(c[0], c[1], c[3]) for c in configs})}
     print(f"[two-disk and energy references: {time.time() - wall0:.0f} s]", file=sys.stderr)
 
     # 3
@@ -359,20 +370,22 @@ def main(argv=None):
     ref_runs = [flow_run(states[sd], sd, REF_DT, "predicted", 0.3, args.t_flow) for sd in seeds]
     runs = {}
     for cfg in configs:
-        v, dt, skin = cfg
+        v, dt, skin, prec = cfg
         try:
-            runs[cfg] = [flow_run(states[sd], sd, dt, v, skin, args.t_flow) for sd in seeds]
+            runs[cfg] = [flow_run(states[sd], sd, dt, v, skin, args.t_flow, precision=prec)
+                         for sd in seeds]
         except UnstableRunError as exc:
             runs[cfg] = exc
-        print(f"[{v} dt={dt:g} skin={skin:g}: {time.time() - wall0:.0f} s]", file=sys.stderr)
+        print(f"[{v} dt={dt:g} skin={skin:g} {prec}: {time.time() - wall0:.0f} s]",
+              file=sys.stderr)
 
     quantities = ["restitution", "sliding velocity", "spin", "energy drift", "flow speed",
                   "vx profile", "omega profile", "rise rate"]
     rows = []
     for cfg in configs:
-        v, dt, skin = cfg
+        v, dt, skin, prec = cfg
         r = runs[cfg]
-        row = {"variant": v, "dt": dt, "skin": skin}
+        row = {"variant": v, "dt": dt, "skin": skin, "precision": prec}
         if isinstance(r, Exception):
             row.update(cost=math.nan, **{q: math.inf for q in quantities})
             row.update({q + " spread": math.nan for q in ("flow speed", "rise rate", "vx profile",
@@ -380,8 +393,8 @@ def main(argv=None):
             rows.append(row)
             continue
         row["cost"] = statistics.median(x["cost"] for x in r)
-        row.update({q: td[(v, dt)][q] for q in ("restitution", "sliding velocity", "spin")})
-        row["energy drift"] = en.get((v, dt), math.nan)
+        row.update({q: td[(v, dt, prec)][q] for q in ("restitution", "sliding velocity", "spin")})
+        row["energy drift"] = en.get((v, dt, prec), math.nan)
         for q in ("flow speed", "rise rate"):
             row[q], row[q + " spread"] = scalar_error(r, ref_runs, q)
         row["vx profile"], row["vx profile spread"] = profile_error(r, ref_runs, "vx_layer")
@@ -402,14 +415,14 @@ def main(argv=None):
               np.std([r["flow speed"] for r in ref_runs], ddof=1) if len(seeds) > 1 else math.nan,
               np.mean([r["rise rate"] for r in ref_runs]),
               np.std([r["rise rate"] for r in ref_runs], ddof=1) if len(seeds) > 1 else math.nan))
-    hdr = (f"{'variant':10s} {'dt':>7s} {'skin':>4s} {'cost s/t':>8s} {'restit.':>8s} "
+    hdr = (f"{'variant':10s} {'dt':>7s} {'skin':>4s} {'prec.':>6s} {'cost s/t':>8s} {'restit.':>8s} "
            f"{'v_slide':>8s} {'spin':>8s} {'E drift':>8s} {'flow speed':>17s} "
            f"{'vx prof':>15s} {'w prof':>15s} {'rise rate':>17s}")
     print(hdr)
     for r in rows:
         def pm(q):
             return f"{r[q]:7.2g}+-{r.get(q + ' spread', math.nan):<7.2g}"
-        print(f"{r['variant']:10s} {r['dt']:7.2g} {r['skin']:4.2g} {r['cost']:8.3g} "
+        print(f"{r['variant']:10s} {r['dt']:7.2g} {r['skin']:4.2g} {r['precision']:>6s} {r['cost']:8.3g} "
               f"{r['restitution']:8.2g} {r['sliding velocity']:8.2g} {r['spin']:8.2g} "
               f"{r['energy drift']:8.2g} {pm('flow speed'):>17s} {pm('vx profile'):>15s} "
               f"{pm('omega profile'):>15s} {pm('rise rate'):>17s}")
@@ -417,9 +430,10 @@ def main(argv=None):
           "relative RMS for the profiles; E drift = max |E - E0| / <E_kin>; +- = standard error "
           "of the paired difference over the seeds)")
 
-    print("\nObserved order of convergence (slope of log error against log dt, skin 0.3):")
+    print("\nObserved order of convergence (slope of log error against log dt, skin 0.3, double):")
     for v in VARIANTS:
-        sub = [r for r in rows if r["variant"] == v and r["skin"] == 0.3]
+        sub = [r for r in rows if r["variant"] == v and r["skin"] == 0.3
+               and r["precision"] == "double"]
         d = [r["dt"] for r in sub]
         parts = []
         for q in quantities:
@@ -436,7 +450,9 @@ def main(argv=None):
         pts = [(r["cost"], r[q]) for r in rows]
         front = pareto(pts)
         print(f"  {q:17s} " + "; ".join(f"{rows[k]['variant']} dt={rows[k]['dt']:g} "
-                                         f"skin={rows[k]['skin']:g}" for k in front))
+                                         f"skin={rows[k]['skin']:g}"
+                                         + (" mixed" if rows[k]["precision"] == "mixed" else "")
+                                         for k in front))
 
     # recommendation: the cheapest configuration whose base-scene errors are within two
     # spreads (indistinguishable from the reference) and whose two-disk errors are within
@@ -451,6 +467,7 @@ def main(argv=None):
     if good:
         best = min(good, key=lambda r: r["cost"])
         print(f"\nRecommended: {best['variant']} dt = {best['dt']:g} skin = {best['skin']:g} "
+              f"precision = {best['precision']} "
               f"(cost {best['cost']:.3g} s per unit time): the cheapest configuration whose "
               f"base-scene observables are within 2 standard errors of the dt = {REF_DT:g} "
               f"ensemble and whose two-disk restitution and spin are within 2 % of the ODE.")
@@ -483,7 +500,7 @@ def profile_sampling(states, seeds, ref_runs, strides, t_flow, out: Path, done: 
     step), reused for k = 1 where they hold the scene's own configuration."""
     sc = _scene({})
     dt, variant, skin = sc.protocol.dt, sc.protocol.damping_velocity, sc.neighbor.skin
-    every_step = done.get((variant, dt, skin))
+    every_step = done.get((variant, dt, skin, "double"))
     runs = {k: (every_step if k == 1 and isinstance(every_step, list) else
                 [flow_run(states[sd], sd, dt, variant, skin, t_flow, profile_stride=k)
                  for sd in seeds]) for k in strides}
@@ -540,7 +557,8 @@ def draw(rows, quantities, path, n_seeds, t_flow):
     for ax, q in zip(axes.flat, quantities):
         pts = [(r["cost"], r[q]) for r in rows]
         for r in rows:
-            mk, col = marks.get((r["variant"], r["skin"]), ("^", "tab:green"))
+            mk, col = (("D", "tab:purple") if r["precision"] == "mixed" else
+                       marks.get((r["variant"], r["skin"]), ("^", "tab:green")))
             if not (math.isfinite(r["cost"]) and math.isfinite(r[q])):
                 continue
             ax.scatter(r["cost"], max(r[q], 1e-16), marker=mk, color=col)
@@ -563,6 +581,7 @@ def draw(rows, quantities, path, n_seeds, t_flow):
     axes.flat[0].scatter([], [], marker="o", color="tab:blue", label="predicted")
     axes.flat[0].scatter([], [], marker="s", color="tab:red", label="half_step (default, as the paper)")
     axes.flat[0].scatter([], [], marker="^", color="tab:green", label="predicted, other skin")
+    axes.flat[0].scatter([], [], marker="D", color="tab:purple", label="contact.precision = mixed")
     axes.flat[0].legend(fontsize=7)
     fig.suptitle(f"Error against cost; labels = dt; bars = 2 standard errors over {n_seeds} "
                  f"seeds (t = {t_flow:g}); dashed = Pareto front")

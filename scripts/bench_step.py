@@ -63,15 +63,15 @@ def _repeat_first_forces(rotating, x, y, vx, vy, omega, i, j, n, shift, rc2, sig
                                                    gamma_n, fx, fy)
 
 
-def simd_check(engines: dict[bool, Engine]) -> bool:
+def simd_check(engines: dict[str, Engine]) -> bool:
     """Print and return whether the force loop's row pass compiled to packed AVX arithmetic
-    (vsqrtpd / vdivpd on ymm or zmm registers), for the types of the engines (by
-    rotating)."""
+    (vsqrtpd / vdivpd on ymm or zmm registers), for the types of the engines (by name:
+    "frictional", "frictionless", and either with " mixed" for contact.precision)."""
     print(f"\nforce loop, row pass (Numba {numba.__version__}, noalias flag "
           f"{'on' if _jit.NOALIAS else 'off: scalar fallback'}, CPU {host_cpu_name()}):")
     ok = True
-    for name, needs in (("frictional", ("vsqrtpd", "vdivpd")), ("frictionless", ("vdivpd",))):
-        e = engines[name == "frictional"]
+    for name, e in engines.items():
+        needs = ("vdivpd",) if name.startswith("frictionless") else ("vsqrtpd", "vdivpd")
         rows, split = e._rows(), e._split()
         width = e._n_terms * PIECE_SLOTS
         ops = _jit.packed_ops(row_forces, e._law(), e._grains(), rows, 0, rows.start.size - 1,
@@ -79,7 +79,7 @@ def simd_check(engines: dict[bool, Engine]) -> bool:
                               split.chunk_flags, split.mask, split.defer, split.defer_grain, 0)
         vector = all(ops[op] > 0 for op in needs)
         ok &= vector
-        print(f"  {name:13s} " + ", ".join(f"{op} {ops[op]}" for op in ops)
+        print(f"  {name:19s} " + ", ".join(f"{op} {ops[op]}" for op in ops)
               + f"  -> {'vectorised' if vector else 'SCALAR'}")
     return ok
 
@@ -178,6 +178,7 @@ def main(argv=None):
     # the scene most of the paper's sweep steps run: a steep slope at the sweeps' dt, where
     # the pair list is rebuilt ~3x as often as in the base scene
     sweep = {"protocol": {"beta_deg": 28.0, "dt": 0.0015}}
+    mixed = {"contact": {"precision": "mixed"}}
     variants = [("b20 rotation", base, False), ("b20 no rotation", norot, False),
                 ("b20 rotation before", merge(base, first), True),
                 ("b20 no rotation before", merge(norot, first), True),
@@ -189,7 +190,9 @@ def main(argv=None):
                 ("b20 no rotation global", merge(norot, glob), False),
                 ("b20 rotation stress", merge(base, {"output": {"stress": True}}), False),
                 ("b28 dt 1.5e-3 rotation", merge(base, sweep), False),
-                ("b28 dt 1.5e-3 before", merge(merge(base, sweep), first), True)]
+                ("b28 dt 1.5e-3 before", merge(merge(base, sweep), first), True),
+                ("b20 rotation mixed", merge(base, mixed), False),
+                ("b20 no rotation mixed", merge(norot, mixed), False)]
     if args.no_baseline:
         variants = [v for v in variants if not v[2]]
     rows = []
@@ -239,17 +242,24 @@ def main(argv=None):
              for name in ("b20 rotation", "b20 no rotation")]
     pairs.append(("output.stress = true", "b20 rotation", "b20 rotation stress"))
     pairs.append(("profiles every 10th step", "b20 rotation every-step profiles", "b20 rotation"))
+    pairs += [("contact.precision mixed", name, name + " mixed")
+              for name in ("b20 rotation", "b20 no rotation")]
     if not args.no_baseline:
         pairs += [("against first kernels", name + " before", name)
                   for name in ("b20 rotation", "b20 no rotation")]
         pairs.append(("first kernels, old scene", "b20 rotation before every-step",
                       "b20 rotation"))
         pairs.append(("against first kernels", "b28 dt 1.5e-3 before", "b28 dt 1.5e-3 rotation"))
+        pairs += [("mixed, first kernels", name + " before", name + " mixed")
+                  for name in ("b20 rotation", "b20 no rotation")]
     print(f"\n{'change':24s} {'scene':22s} {'before ns':>9s} {'after ns':>9s} {'after/before':>12s}")
     for change, before, after in pairs:
         b, a = by[before][3], by[after][3]
         print(f"{change:24s} {after:22s} {b:9.1f} {a:9.1f} {a / b:12.3f}")
-    simd_check({True: cases[0].engine, False: cases[1].engine})
+    named = {c.name: c.engine for c in cases}
+    simd_check({"frictional": named["b20 rotation"], "frictionless": named["b20 no rotation"],
+                "frictional mixed": named["b20 rotation mixed"],
+                "frictionless mixed": named["b20 no rotation mixed"]})
     if not args.no_baseline:
         print(f"\none run-loop call, no step: {costs[0] * 1e6:.1f} us with the structures, "
               f"{costs[1] * 1e6:.1f} us with the first kernels' arguments (a step: "

@@ -82,6 +82,9 @@ class Contact:
     gamma_n: float = 100.0   # normal damping, not mass-scaled
     gamma_s: float = 100.0   # transverse damping
     rotation: bool = True    # False: no transverse force and no angular degrees of freedom
+    # "double", or "mixed": the force loop reads the partners' displacements since the pair
+    # list's build and damping velocities as float32 (sim.kernels.partners; docs/performance.md)
+    precision: str = "double"
 
     @property
     def frictional(self) -> bool:
@@ -148,6 +151,7 @@ class Output:
 
 
 REBUILD_CRITERIA = ("local", "global")
+PRECISIONS = ("double", "mixed")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -525,6 +529,9 @@ def validate_scene(scene: Scene, problems: Problems | None = None, *, load=None)
     _range(p, "contact.mu", c.mu, 0.0, 100.0)
     _range(p, "contact.gamma_n", c.gamma_n, 0.0, 1e6)
     _range(p, "contact.gamma_s", c.gamma_s, 0.0, 1e6)
+    if c.precision not in PRECISIONS:
+        p.add("contact.precision",
+              f'contact.precision = "{c.precision}" must be one of {", ".join(PRECISIONS)}')
     _range(p, "chute.length", ch.length, 1.0, 1e7)
     _range(p, "chute.height", ch.height, 1.0, 1e6)
     _range(p, "chute.base_diameter", ch.base_diameter, 0.05, 10.0)

@@ -49,6 +49,7 @@ SURFACE_COLUMN_WIDTH = 2.0
 # Threads beyond this share nothing more out (a grain's slab marks are bits of a uint64).
 MAX_THREADS = 64
 _EMPTY = np.zeros(0)  # the angular arrays of a scene without rotation (never touched)
+_EMPTY_WORDS = np.zeros(0, np.uint64)  # the packed partner data of a scene in double precision
 
 
 class UnstableRunError(RuntimeError):
@@ -91,6 +92,7 @@ class Engine:
         self._cell_start = np.zeros(rows * n_cols + 1, np.int64)
         self._cell_fill = np.zeros(rows * n_cols + 1, np.int64)
         self.law_name = getattr(scene.contact, "law", "lj")
+        self._mixed = scene.contact.precision == "mixed"
         variant = contact.variant(self._law())
         self._n_terms, self._n_sums = variant.n_terms, variant.n_sums
         self._defer_grain = np.zeros(0, INDEX)
@@ -129,6 +131,14 @@ class Engine:
         # and what the last drift added to it (sim.kernels.integrate.drift_status)
         self._disp_bound = np.array([np.inf, 0.0])
         self._grain_area = np.pi * self.state.radius ** 2  # for the area-fraction profile
+        # contact.precision = "mixed": the positions at the build and the packed float32
+        # displacements and damping velocities the row pass reads (sim.kernels.partners)
+        n_all = self.state.n if self._mixed else 0
+        self._x_build, self._y_build = np.zeros(n_all), np.zeros(n_all)
+        self._pxy = np.zeros(n_all, np.uint64) if self._mixed else _EMPTY_WORDS
+        self._pvd = np.zeros(n_all, np.uint64) if self._mixed else _EMPTY_WORDS
+        # ... and the bound on the displacements since the build that keeps them small
+        self._travel = np.zeros(1 if self._mixed else 0)
         # velocities the damping forces see (sim.kernels.integrate); 0 for base disks
         self._predict = scene.protocol.damping_velocity == "predicted"
         if self._predict:
@@ -247,6 +257,7 @@ class Engine:
         store_bands(g, self._inv_band_h, self._band_range.shape[0] - 1)
         self._disp_range[:] = 0.0
         self._disp_bound[0] = 0.0
+        self._travel[:] = 0.0
         self.rebuilds += 1
 
     def _sort_grains(self) -> None:
@@ -304,6 +315,8 @@ class Engine:
         self._row_shift, self._row_rc2, self._row_frac = (np.zeros(slots) for _ in range(3))
         self._row_law = np.zeros((contact.n_constants(self.law_name), slots))
         self._row_flip, self._row_rank = np.zeros(cap, np.bool_), np.zeros(cap, INDEX)
+        mixed_slots = slots if self._mixed else 0
+        self._row_base_dx, self._row_base_dy = np.zeros(mixed_slots), np.zeros(mixed_slots)
 
     def _grow_defer(self, needed: int) -> None:
         cap = int(needed * 1.5) + 64
@@ -321,7 +334,8 @@ class Engine:
                       self._wd if rot else _EMPTY, s.image_x, self._x_ref, self._y_ref,
                       self._band_ref, self._band_grain, self._band_start, self._band_x_ref,
                       self._band_y_ref, s.radius, s.inv_mass, s.inv_inertia if rot else _EMPTY,
-                      s.is_large, self._grain_area, s.n_mobile)
+                      s.is_large, self._grain_area, self._x_build, self._y_build, self._pxy,
+                      self._pvd, s.n_mobile)
 
     def _pairs(self) -> Pairs:
         return Pairs(self._pair_i, self._pair_j, self._pair_shift, self._pair_rc2,
@@ -330,7 +344,7 @@ class Engine:
     def _rows(self) -> Rows:
         return Rows(self._row_start, self._row_grain, self._row_j, self._row_shift, self._row_rc2,
                     self._row_frac, self._row_law, self._row_pair, self._row_flip, self._row_rank,
-                    self._row_load, self._row_place)
+                    self._row_load, self._row_place, self._row_base_dx, self._row_base_dy)
 
     def _cells(self) -> Cells:
         return Cells(self._cell_of, self._cell_start, self._cell_fill, self._cell_items)
@@ -358,7 +372,7 @@ class Engine:
         return Work(self._layer_sums, self._band_parts, self._band_range, self._disp_range,
                     self._block_status, self._profile_steps, self._diag, self._stress_sums,
                     self._base_force, self._dissipation, self._stress_steps, self._part_step,
-                    self._disp_bound)
+                    self._disp_bound, self._travel)
 
     @property
     def _pair_arrays(self):
@@ -577,15 +591,18 @@ class Engine:
     _GROWN_BUFFERS = frozenset({
         "_pair_i", "_pair_j", "_pair_shift", "_pair_rc2", "_pair_frac", "_pair_law", "_row_j",
         "_row_pair", "_row_shift", "_row_rc2", "_row_frac", "_row_law", "_row_flip",
-        "_row_rank", "_defer_grain", "_defer"})
+        "_row_rank", "_defer_grain", "_defer", "_row_base_dx", "_row_base_dy"})
     # scratch of the pair-list build: their sizes follow the grid the grains' radii give
     # (an engine made from another run's state may size them otherwise), and the build
     # adapts to any size that holds the grid's columns; a restore makes sure they do
     _BUILD_SCRATCH = frozenset({"_cell_start", "_cell_fill", "_col_pair"})
     # (the bound of the displacements' half range is not kept either: a restore sets it to
     # +inf, so the next drift takes the ranges, and the run goes on as it would have)
+    # (nor the packed partner data of mixed precision: the drift that opens the next call
+    # writes them from the restored state, sim.kernels.partners)
     _CHECKPOINT_SKIP = frozenset({"scene", "rng", "state", "_band_grain", "_band_start",
-                                  "_band_x_ref", "_band_y_ref", "_part_step", "_disp_bound"})
+                                  "_band_x_ref", "_band_y_ref", "_part_step", "_disp_bound",
+                                  "_pxy", "_pvd"})
     # values the scene alone fixes when the engine is made (never changed after): a
     # checkpoint with others is of another scene, whose arrays this engine would read by its
     # own rules (e.g. another skin's bands, or damping velocities of another kind, in arrays
@@ -667,7 +684,10 @@ class Engine:
                     scalars[k] = have_scalars[k]
         problems = []
         for kind, have, got in (("array", have_arrays, arrays), ("value", have_scalars, scalars)):
-            missing = sorted(set(have) - set(got))
+            # (an array this engine has empty holds nothing to restore: a scene's unused
+            # buffers, e.g. those of mixed precision in double, which older checkpoints lack)
+            missing = sorted(k for k in set(have) - set(got)
+                             if kind == "value" or have[k].size > 0)
             extra = sorted(set(got) - set(have))
             if missing:
                 problems.append(f"lacks the {kind}s {missing}")

@@ -28,6 +28,7 @@ buffers are grown: the first step then starts at phase 3 with a rebuild.
 
 from numba.extending import overload
 
+from sim.kernels import contact
 from sim.kernels._jit import kernel
 from sim.kernels.borrowed import borrowed
 from sim.kernels.forces import buffer_parts, deep_pair, row_forces, zero_forces
@@ -35,6 +36,7 @@ from sim.kernels.integrate import kick_drift, store_bands
 from sim.kernels.neighbors import build_pairs, store_reference
 from sim.kernels.layout import Split
 from sim.kernels.parallel import build_pairs_parallel, forces_parallel, kick_drift_parallel
+from sim.kernels.partners import far_travelled, pack
 from sim.kernels.stress import sample_stress
 from sim.kernels.status import (DEEP_OVERLAP, DIAG_DEFER_NEEDED, DIAG_GRAIN, DIAG_PAIRS_NEEDED,
                                 DIAG_PARTNER, DIAG_REBUILDS, DIAG_STATUS, DIAG_STEP, OK,
@@ -105,6 +107,8 @@ def contact_forces(law, g, rows, split, deep2):
     rows = borrowed(rows)
     split = borrowed(split)
     zero_forces(law, g, 0)
+    if contact.mixed(law):  # (in the run loop the drift and the build keep them up to date)
+        pack(g)
     return forces(law, g, rows, split, deep2)
 
 
@@ -138,6 +142,8 @@ def finish_rebuild(n_pairs, g, pairs, split, p, w, step):
     w.disp_range[0] = 0.0
     w.disp_range[1] = 0.0
     w.disp_bound[0] = 0.0
+    for k in range(w.travel.size):
+        w.travel[k] = 0.0
     return False
 
 
@@ -172,7 +178,8 @@ def advance(law, g, pairs, rows, cells, split, p, w, step0, n_steps, resume):
         if st != OK:  # pairs.count keeps its value
             return stopped(w, pairs, st, step0, n_pairs), 0
     for s in range(n_steps):
-        if resume and s == 0 or w.disp_range[0] ** 2 + w.disp_range[1] ** 2 > limit2:
+        if (resume and s == 0 or w.disp_range[0] ** 2 + w.disp_range[1] ** 2 > limit2
+                or far_travelled(w)):
             n_pairs = rebuild(law, g, pairs, rows, cells, split, p)
             if finish_rebuild(n_pairs, g, pairs, split, p, w, step0 + s):
                 return PAIR_OVERFLOW, s

@@ -9,7 +9,9 @@ slot leaves in the force buffer), ``n_sums`` (the sums a grain receives: 3 with 
 else 2), ``row_terms`` (the law over the slots of one chunk of the row layout, vectorised
 across its lanes, `sim.kernels.forces`), ``j_terms`` and ``lane_sums`` (what a slot adds to
 its partner, what a lane's row adds to its grain, as tuples), ``add`` (add such a tuple to
-a grain), ``energy`` (a pair's elastic energy and the power its forces dissipate); and, for the
+a grain), ``energy`` (a pair's elastic energy and the power its forces dissipate), ``mixed``
+(whether its row pass reads the partners' data as float32 pairs, `sim.kernels.partners`:
+the row pass is written once over a partners reader); and, for the
 whole law, ``N_CONSTANTS`` and ``pair_constants`` (what the pair-list build stores per
 pair), ``parameters`` (from the scene's [contact] section) and ``repulsion``,
 ``stiffness``, ``contact_stiffness`` (plain Python, for the dt check in `sim.stability`).
@@ -63,6 +65,11 @@ def pair_constants(law, r_i, r_j):
     """The law's per-pair constants for radii r_i, r_j (a tuple of N_CONSTANTS floats)."""
 
 
+def mixed(law):
+    """Whether the law's row pass reads the packed float32 partner data (compile-time
+    constant)."""
+
+
 def n_terms(law):
     """Rows of terms a slot leaves in the force buffer (compile-time constant)."""
 
@@ -107,6 +114,12 @@ def _energy(law, dx, dy, r2, dvx, dvy, w_i, w_j, sig2, frac):
     fn = law_module(law)[1].energy
     return lambda law, dx, dy, r2, dvx, dvy, w_i, w_j, sig2, frac: fn(
         law, dx, dy, r2, dvx, dvy, w_i, w_j, sig2, frac)
+
+
+@overload(mixed, inline="always")
+def _mixed(law):
+    value = law_module(law)[1].mixed
+    return lambda law: value
 
 
 @overload(n_terms, inline="always")

@@ -6,12 +6,15 @@ lists the laws):
 
 - the parameters (a namedtuple per variant: ``LJFrictional`` with the transverse force and
   spin, ``LJFrictionless`` without, for scenes with ``contact.rotation = false``, mu = 0 or
-  gamma_s = 0, which then pay nothing for it);
+  gamma_s = 0, which then pay nothing for it; ``LJFrictionalMixed``,
+  ``LJFrictionlessMixed`` the same for ``contact.precision = "mixed"``);
 - the per-pair constants the pair-list build stores (`pair_constants`: sigma_ij**2);
 - the row pass: the law over the slots of a chunk of the row layout (`sim.kernels.rows`),
   one lane a grain, vectorised by the force loop's noalias kernel (`sim.kernels.forces`),
   writing the partners' terms into rows of a buffer and the lanes' sums (`row_terms`), and
-  how those are added to the grains (`j_terms`, `lane_sums`, `add`);
+  how those are added to the grains (`j_terms`, `lane_sums`, `add`); written once over what
+  a slot reads of its grains (`sim.kernels.partners`: ``exact`` in double precision,
+  ``mixed`` from the packed float32 data), one variant each;
 - the pair's elastic energy and the power its forces dissipate (`frictional_energy`,
   `frictionless_energy`), for the energy balance of runs with ``output.stress``;
 - the force and stiffness behind the stability limit on dt (`repulsion`, `stiffness`,
@@ -32,6 +35,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from sim.kernels import partners
 from sim.kernels._jit import inline
 from sim.kernels.layout import ROW_LANES
 
@@ -123,47 +127,35 @@ GX, GY, TJ = range(3)
 SX, SY, ST = range(3)
 
 
-@inline
-def slot(g, rows, s0, q0, qq, r0, lane):
-    """Pair q0 + qq of the row in ``lane`` of the chunk whose slots start at s0 and whose
-    lanes start at r0: its buffer column t, its slot s, the lane's grain i, the partner j,
-    the nearest-image separation r_i - r_j, its square and (R_i + R_j)**2. Unsigned
-    indices: no negative-index test (LLVM would make every load a gather)."""
-    t = np.uint64(qq * ROW_LANES + lane)
-    s = s0 + np.uint64((q0 + qq) * ROW_LANES + lane)
-    i = np.uint64(rows.grain[r0 + np.uint64(lane)])
-    j = rows.j[s]
-    dx = g.x[i] - g.x[j] + rows.shift[s]
-    dy = g.y[i] - g.y[j]
-    return t, s, i, j, dx, dy, dx * dx + dy * dy, rows.rc2[s]
-
-
-@inline
-def frictional_row_terms(law, g, rows, s0, q0, q1, r0, deep2, buf, stride, acc):
-    """Pairs q0 <= q < q1 of the rows of the chunk whose slots start at s0 and whose lanes
-    start at r0: terms into buf (column (q - q0) ROW_LANES + lane), the lanes' sums and
-    least r**2 - deep2 r_c**2 into acc.
-    A slot out of contact (r >= r_c, the padding included) gives zero terms: no branch, so
-    that LLVM computes the ROW_LANES lanes as one vector; the lanes' grains are loaded once,
-    their partners through gathers."""
-    deep_row = 3 * ROW_LANES
-    for qq in range(q1 - q0):
-        for lane in range(ROW_LANES):
-            t, s, i, j, dx, dy, r2, rc2 = slot(g, rows, s0, q0, qq, r0, lane)
-            gx, gy, a_i, a_j, f_t = frictional_pair(law, dx, dy, r2, g.vdx[i] - g.vdx[j],
-                                                    g.vdy[i] - g.vdy[j], g.wd[i], g.wd[j],
-                                                    rows.c[0, s], rows.frac[s])
-            on = r2 < rc2
-            gx = gx if on else 0.0
-            gy = gy if on else 0.0
-            f_t = f_t if on else 0.0
-            buf[GX * stride + t] = gx
-            buf[GY * stride + t] = gy
-            buf[TJ * stride + t] = a_j * f_t
-            acc[SX * ROW_LANES + lane] += gx
-            acc[SY * ROW_LANES + lane] += gy
-            acc[ST * ROW_LANES + lane] -= a_i * f_t
-            acc[deep_row + lane] = min(acc[deep_row + lane], r2 - deep2 * rc2)
+def _frictional_row_terms(partners):
+    """The frictional row pass over what ``partners`` reads of a slot
+    (`sim.kernels.partners`: ``exact`` or ``mixed``)."""
+    @inline
+    def row_terms(law, g, rows, s0, q0, q1, r0, deep2, buf, stride, acc):
+        """Pairs q0 <= q < q1 of the rows of the chunk whose slots start at s0 and whose
+        lanes start at r0: terms into buf (column (q - q0) ROW_LANES + lane), the lanes'
+        sums and least r**2 - deep2 r_c**2 into acc.
+        A slot out of contact (r >= r_c, the padding included) gives zero terms: no branch,
+        so that LLVM computes the ROW_LANES lanes as one vector; the lanes' grains are
+        loaded once, their partners through gathers."""
+        deep_row = 3 * ROW_LANES
+        for qq in range(q1 - q0):
+            for lane in range(ROW_LANES):
+                t, s, i, j, dx, dy, r2, rc2, dvx, dvy = partners(g, rows, s0, q0, qq, r0, lane)
+                gx, gy, a_i, a_j, f_t = frictional_pair(law, dx, dy, r2, dvx, dvy, g.wd[i],
+                                                        g.wd[j], rows.c[0, s], rows.frac[s])
+                on = r2 < rc2
+                gx = gx if on else 0.0
+                gy = gy if on else 0.0
+                f_t = f_t if on else 0.0
+                buf[GX * stride + t] = gx
+                buf[GY * stride + t] = gy
+                buf[TJ * stride + t] = a_j * f_t
+                acc[SX * ROW_LANES + lane] += gx
+                acc[SY * ROW_LANES + lane] += gy
+                acc[ST * ROW_LANES + lane] -= a_i * f_t
+                acc[deep_row + lane] = min(acc[deep_row + lane], r2 - deep2 * rc2)
+    return row_terms
 
 
 @inline
@@ -189,23 +181,24 @@ def frictional_add(g, a, terms):
     g.torque[a] += terms[2]
 
 
-@inline
-def frictionless_row_terms(law, g, rows, s0, q0, q1, r0, deep2, buf, stride, acc):
-    """`frictional_row_terms` without the transverse force."""
-    deep_row = 2 * ROW_LANES
-    for qq in range(q1 - q0):
-        for lane in range(ROW_LANES):
-            t, s, i, j, dx, dy, r2, rc2 = slot(g, rows, s0, q0, qq, r0, lane)
-            f_over_r = frictionless_pair(law, dx, dy, r2, g.vdx[i] - g.vdx[j],
-                                         g.vdy[i] - g.vdy[j], rows.c[0, s])
-            on = r2 < rc2
-            gx = f_over_r * dx if on else 0.0
-            gy = f_over_r * dy if on else 0.0
-            buf[GX * stride + t] = gx
-            buf[GY * stride + t] = gy
-            acc[SX * ROW_LANES + lane] += gx
-            acc[SY * ROW_LANES + lane] += gy
-            acc[deep_row + lane] = min(acc[deep_row + lane], r2 - deep2 * rc2)
+def _frictionless_row_terms(partners):
+    """`_frictional_row_terms` without the transverse force."""
+    @inline
+    def row_terms(law, g, rows, s0, q0, q1, r0, deep2, buf, stride, acc):
+        deep_row = 2 * ROW_LANES
+        for qq in range(q1 - q0):
+            for lane in range(ROW_LANES):
+                t, s, i, j, dx, dy, r2, rc2, dvx, dvy = partners(g, rows, s0, q0, qq, r0, lane)
+                f_over_r = frictionless_pair(law, dx, dy, r2, dvx, dvy, rows.c[0, s])
+                on = r2 < rc2
+                gx = f_over_r * dx if on else 0.0
+                gy = f_over_r * dy if on else 0.0
+                buf[GX * stride + t] = gx
+                buf[GY * stride + t] = gy
+                acc[SX * ROW_LANES + lane] += gx
+                acc[SY * ROW_LANES + lane] += gy
+                acc[deep_row + lane] = min(acc[deep_row + lane], r2 - deep2 * rc2)
+    return row_terms
 
 
 @inline
@@ -260,19 +253,33 @@ def frictionless_energy(law, dx, dy, r2, dvx, dvy, w_i, w_j, sig2, frac):
     return elastic_energy(r2, sig2), law.gamma_n * v_n * v_n, 0.0, 0.0
 
 
-FRICTIONAL = SimpleNamespace(rotates=True, n_terms=3, n_sums=3, row_terms=frictional_row_terms,
-                             j_terms=frictional_j_terms, lane_sums=frictional_lane_sums,
-                             add=frictional_add, energy=frictional_energy)
-FRICTIONLESS = SimpleNamespace(rotates=False, n_terms=2, n_sums=2,
-                               row_terms=frictionless_row_terms, j_terms=frictionless_j_terms,
-                               lane_sums=frictionless_lane_sums, add=frictionless_add,
-                               energy=frictionless_energy)
-VARIANTS = {LJFrictional: FRICTIONAL, LJFrictionless: FRICTIONLESS}
+def _variant(rotates, row_terms, mixed):
+    if rotates:
+        return SimpleNamespace(rotates=True, n_terms=3, n_sums=3, row_terms=row_terms,
+                               j_terms=frictional_j_terms, lane_sums=frictional_lane_sums,
+                               add=frictional_add, energy=frictional_energy, mixed=mixed)
+    return SimpleNamespace(rotates=False, n_terms=2, n_sums=2, row_terms=row_terms,
+                           j_terms=frictionless_j_terms, lane_sums=frictionless_lane_sums,
+                           add=frictionless_add, energy=frictionless_energy, mixed=mixed)
+
+
+# (contact.precision = "mixed": the partners' data as float32 pairs, `sim.kernels.partners`)
+LJFrictionalMixed = namedtuple("LJFrictionalMixed", LJFrictional._fields)
+LJFrictionlessMixed = namedtuple("LJFrictionlessMixed", LJFrictionless._fields)
+VARIANTS = {
+    LJFrictional: _variant(True, _frictional_row_terms(partners.exact), False),
+    LJFrictionless: _variant(False, _frictionless_row_terms(partners.exact), False),
+    LJFrictionalMixed: _variant(True, _frictional_row_terms(partners.mixed), True),
+    LJFrictionlessMixed: _variant(False, _frictionless_row_terms(partners.mixed), True),
+}
 
 
 def parameters(contact, rotating):
     """The law's parameters from a scene's [contact] section (``gamma_n``, ``gamma_s``,
-    ``mu``), for the variant with (``rotating``) or without the transverse force."""
+    ``mu``, ``precision``), for the variant with (``rotating``) or without the transverse
+    force."""
+    mixed = getattr(contact, "precision", "double") == "mixed"
     if rotating:
-        return LJFrictional(float(contact.gamma_n), float(contact.gamma_s), float(contact.mu))
-    return LJFrictionless(float(contact.gamma_n))
+        cls = LJFrictionalMixed if mixed else LJFrictional
+        return cls(float(contact.gamma_n), float(contact.gamma_s), float(contact.mu))
+    return (LJFrictionlessMixed if mixed else LJFrictionless)(float(contact.gamma_n))

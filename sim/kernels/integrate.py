@@ -37,6 +37,7 @@ from sim.kernels import contact
 from sim.kernels._jit import exact_helper, exact_inline, exact_simd, helper, inline
 from sim.kernels.floatbits import bits_float, float_bits
 from sim.kernels.layout import GRAIN_BLOCK
+from sim.kernels.partners import pack_pair
 from sim.kernels.status import BELOW_BASE, DIAG_GRAIN, NONFINITE, OK, TOO_FAST
 
 # Columns of a block's (n_layers, 5) profile sums: sums of vx and omega, grain count,
@@ -313,12 +314,24 @@ def needs_care(g, a0, a1, p):
 
 @exact_simd
 def move(g, a0, a1, p):
-    """x += dt v, y += dt v for grains a0 <= i < a1 (none needing care)."""
+    """x += dt v, y += dt v for grains a0 <= i < a1 (none needing care); with mixed
+    precision also the grains' packed displacements since the build and damping velocities
+    (`sim.kernels.partners`: the row pass of this step reads them)."""
     x, y, vx, vy = g.x, g.y, g.vx, g.vy
     dt = p.dt
-    for i in range(np.uint64(a0), np.uint64(a1)):
-        x[i] = x[i] + dt * vx[i]
-        y[i] = y[i] + dt * vy[i]
+    if g.pxy.size == 0:
+        for i in range(np.uint64(a0), np.uint64(a1)):
+            x[i] = x[i] + dt * vx[i]
+            y[i] = y[i] + dt * vy[i]
+    else:
+        x_build, y_build, vdx, vdy, pxy, pvd = g.x_build, g.y_build, g.vdx, g.vdy, g.pxy, g.pvd
+        for i in range(np.uint64(a0), np.uint64(a1)):
+            xi = x[i] + dt * vx[i]
+            yi = y[i] + dt * vy[i]
+            x[i] = xi
+            y[i] = yi
+            pxy[i] = pack_pair(xi - x_build[i], yi - y_build[i])
+            pvd[i] = pack_pair(vdx[i], vdy[i])
 
 
 @exact_helper
@@ -397,6 +410,9 @@ def drift_careful(g, a0, a1, p):
         longest_y = max(longest_y, max(sy * sy, (yi - y[i]) * (yi - y[i])))
         x[i] = xi
         y[i] = yi
+        if g.pxy.size > 0:  # mixed precision (`move`)
+            g.pxy[i] = pack_pair(xi - g.x_build[i], yi - g.y_build[i])
+            g.pvd[i] = pack_pair(g.vdx[i], g.vdy[i])
     return status, bad, longest_x, longest_y
 
 
@@ -504,6 +520,8 @@ def drift_status(g, p, w, n_parts, do_drift):
         longest_y = max(longest_y, w.part_step[b, 1])
     w.disp_bound[1] = math.sqrt(longest_x + longest_y)
     w.disp_bound[0] += w.disp_bound[1] + ROUNDING * (p.period + p.top + 2.0 * p.skin)
+    if w.travel.size > 0:  # mixed precision: no grain has moved further since the build
+        w.travel[0] += w.disp_bound[1]
     # (a hair below the limit: the bound's own rounding never hides a rebuild)
     return status, w.disp_bound[0] > 0.5 * p.skin * (1.0 - 1e-9)
 

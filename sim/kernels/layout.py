@@ -22,11 +22,15 @@ import numpy as np
 # band of the rebuild criterion y_ref puts the grain in (`sim.kernels.integrate`);
 # band_grain: each grain block's mobile grains in band order, band_start: (blocks, bands + 1)
 # the first slot of each band in a block, band_x_ref, band_y_ref: the grains' x_ref, y_ref
-# in that order (all set with x_ref, y_ref: store_bands); area: pi R**2.
+# in that order (all set with x_ref, y_ref: store_bands); area: pi R**2. x_build, y_build
+# (every grain, x wrapped), pxy, pvd (uint64): the positions at the build and the packed
+# float32 displacements since and damping velocities of a law with mixed precision
+# (`sim.kernels.partners`; zero-length otherwise).
 Grains = namedtuple("Grains", [
     "x", "y", "vx", "vy", "omega", "fx", "fy", "torque", "vdx", "vdy", "wd", "image_x",
     "x_ref", "y_ref", "band_ref", "band_grain", "band_start", "band_x_ref", "band_y_ref",
-    "radius", "inv_mass", "inv_inertia", "is_large", "area", "n_mobile"])
+    "radius", "inv_mass", "inv_inertia", "is_large", "area", "x_build", "y_build", "pxy", "pvd",
+    "n_mobile"])
 
 # (i, j) with i < j; x_i - x_j + shift is the nearest-image separation; rc2 = (R_i + R_j)**2;
 # frac = R_i / (R_i + R_j) (contact point); c: the contact law's own per-pair constants
@@ -44,11 +48,13 @@ Pairs = namedtuple("Pairs", ["i", "j", "shift", "rc2", "frac", "c", "count"])
 # ROW_LANES; lanes past the last mobile grain repeat a grain and hold no pair); j: the
 # partner; shift, rc2, frac, c: the pair's constants seen from the row's grain;
 # pair: the pair's index in the list; flip, rank: per pair, whether it sits in j's row and
-# its place in its row; load, place: per grain, its row's length and first slot.
+# its place in its row; load, place: per grain, its row's length and first slot; base_dx,
+# base_dy: the separation at the build, shift included (mixed precision only,
+# `sim.kernels.partners`; zero-length otherwise).
 # Written by the pair-list build only, after the list. (A structure of its own, not a field of
 # ``Pairs``: Numba's threaded loops take structures of arrays, not structures of structures.)
 Rows = namedtuple("Rows", ["start", "grain", "j", "shift", "rc2", "frac", "c", "pair", "flip",
-                           "rank", "load", "place"])
+                           "rank", "load", "place", "base_dx", "base_dy"])
 
 # Cell-list scratch of the build: cell of each grain, counting-sort offsets, grains by cell.
 Cells = namedtuple("Cells", ["of", "start", "fill", "items"])
@@ -92,11 +98,14 @@ Params = namedtuple("Params", [
 # part_step: (threads, 2) each thread's largest squared move of a grain along x and along
 # y in the last drift; disp_bound: (2,) an upper bound of the displacements' half range
 # since the build (the ranges are taken only when it reaches the limit:
-# `sim.kernels.integrate.drift_status`) and what the last drift added to it.
+# `sim.kernels.integrate.drift_status`) and what the last drift added to it; travel: (1,)
+# with mixed precision, the sum of the steps' largest moves since the build, which bounds
+# every grain's displacement since (`sim.kernels.partners.MIXED_TRAVEL`; zero-length
+# otherwise).
 Work = namedtuple("Work", [
     "layer_sums", "band_parts", "band_range", "disp_range", "block_status", "n_profile_steps",
     "diag", "stress_sums", "base_force", "dissipation", "n_stress_steps", "part_step",
-    "disp_bound"])
+    "disp_bound", "travel"])
 
 # Bytes of a cache line (x86-64 and most ARM cores).
 CACHE_LINE = 64

@@ -21,6 +21,7 @@ import numpy as np
 from sim.kernels import contact
 from sim.kernels._jit import helper, inline, kernel, simd
 from sim.kernels.pairs import min_image, nearest_image
+from sim.kernels.partners import store_build
 from sim.kernels.rows import build_rows
 
 
@@ -118,7 +119,9 @@ def build_pairs(law, g, pairs, rows, cells, p, col_pair):
 @helper
 def sort_into_cells(g, cells, p):
     """Wrap x and sort the grains into cells (cells.start, cells.items); returns the grid
-    (n_cols, n_rows, big_span: the big grains' stencil half-width in cells)."""
+    (n_cols, n_rows, big_span: the big grains' stencil half-width in cells). Mixed
+    precision's positions at the build are stored here, after the wrap
+    (`sim.kernels.partners`)."""
     x, y, image_x = g.x, g.y, g.image_x
     period = p.period
     n = x.size
@@ -130,6 +133,7 @@ def sort_into_cells(g, cells, p):
             if x[i] >= period:  # -tiny + period rounds to period
                 x[i] -= period
                 image_x[i] += 1
+    store_build(g)
     cell_w = cell_width(period, p.skin, p.small_radius)
     n_cols = int(round(period / cell_w))
     big_span = int(math.ceil((2.0 * p.max_radius + p.skin) / cell_w))

@@ -159,6 +159,7 @@ def fill_slots(g, pairs, rows, c0, c1):
     m = np.uint64(g.n_mobile)
     lanes = np.uint64(ROW_LANES)
     n_c = r.c.shape[0]
+    with_base = r.base_dx.size > 0  # mixed precision (`sim.kernels.partners`)
     for c in range(np.uint64(c0), np.uint64(c1)):
         s0 = np.uint64(r.start[c])
         length = (np.uint64(r.start[c + 1]) - s0) // lanes
@@ -180,6 +181,9 @@ def fill_slots(g, pairs, rows, c0, c1):
                     r.frac[s] = 1.0 - pairs.frac[k] if flip else pairs.frac[k]
                     for q2 in range(n_c):
                         r.c[q2, s] = pairs.c[q2, k]
+                    if with_base:
+                        r.base_dx[s] = g.x[a] - g.x[r.j[s]] + r.shift[s]
+                        r.base_dy[s] = g.y[a] - g.y[r.j[s]]
                 else:
                     r.j[s] = a
                     r.shift[s] = 0.0
@@ -188,3 +192,6 @@ def fill_slots(g, pairs, rows, c0, c1):
                     for q2 in range(n_c):
                         r.c[q2, s] = 0.0
                     r.pair[s] = 0
+                    if with_base:
+                        r.base_dx[s] = 0.0
+                        r.base_dy[s] = 0.0

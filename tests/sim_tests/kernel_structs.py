@@ -17,6 +17,9 @@ def grains(x, y, radius, n_mobile, **given) -> Grains:
     fields["band_ref"] = np.zeros(n, np.int32)
     fields["band_grain"] = np.zeros(n, np.uint32)
     fields["band_start"] = np.zeros((1, 2), np.int64)  # one band, empty (no build)
+    # double precision: no packed partner data (sim.kernels.partners)
+    fields.update(x_build=np.zeros(0), y_build=np.zeros(0), pxy=np.zeros(0, np.uint64),
+                  pvd=np.zeros(0, np.uint64))
     fields.update(x=x, y=y, radius=radius, n_mobile=n_mobile, **given)
     return Grains(**fields)
 
@@ -34,7 +37,7 @@ def rows(pair_cap: int, n: int, n_mobile: int) -> Rows:
                 np.zeros(slots, np.uint32), np.zeros(slots), np.zeros(slots), np.zeros(slots),
                 np.zeros((N_CONSTANTS, slots)), np.zeros(slots, np.uint32),
                 np.zeros(pair_cap, np.bool_), np.zeros(pair_cap, np.uint32), np.zeros(n, np.int64),
-                np.zeros(n, np.int64))
+                np.zeros(n, np.int64), np.zeros(0), np.zeros(0))
 
 
 def cells(n: int, n_cells: int) -> Cells:

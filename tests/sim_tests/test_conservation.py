@@ -30,13 +30,15 @@ from sim.engine import Engine  # noqa: E402
 
 
 def make_scene(grains, *, dt, gamma_n, mu=0.5, gamma_s=100.0, rotation=True, base=False,
-               top_wall=False, gravity=False, beta_deg=0.0, length=12.0, height=20.0):
+               top_wall=False, gravity=False, beta_deg=0.0, length=12.0, height=20.0,
+               precision="double"):
     return scene_from_dict({
         "grains": {"explicit": grains},
         "chute": {"length": length, "height": height, "base": base, "top_wall": top_wall},
         "protocol": {"gravity": gravity, "settle_steps": 0, "dt": dt, "steps": 1000,
                      "beta_deg": beta_deg},
-        "contact": {"mu": mu, "gamma_n": gamma_n, "gamma_s": gamma_s, "rotation": rotation},
+        "contact": {"mu": mu, "gamma_n": gamma_n, "gamma_s": gamma_s, "rotation": rotation,
+                    "precision": precision},
     })
 
 
@@ -124,12 +126,16 @@ def _free_cluster(seed, speed, spin, large_every=3, n_rows=4):
     return grains
 
 
-@pytest.mark.parametrize("gamma_n,mu,gamma_s", [(100.0, 0.5, 100.0), (10.0, 0.5, 100.0),
-                                                (0.0, 0.3, 20.0)])
-def test_momentum_and_angular_momentum_conserved_in_free_collisions(gamma_n, mu, gamma_s):
+@pytest.mark.parametrize("gamma_n,mu,gamma_s,precision", [
+    (100.0, 0.5, 100.0, "double"), (10.0, 0.5, 100.0, "double"), (0.0, 0.3, 20.0, "double"),
+    (100.0, 0.5, 100.0, "mixed")])
+def test_momentum_and_angular_momentum_conserved_in_free_collisions(gamma_n, mu, gamma_s,
+                                                                    precision):
+    """(In mixed precision too: each pair's force is computed once and added to both grains
+    with opposite signs, whatever precision the separation was computed in.)"""
     grains = _free_cluster(seed=11, speed=1.5, spin=1.0)
     eng = Engine(make_scene(grains, dt=1e-4, gamma_n=gamma_n, mu=mu, gamma_s=gamma_s,
-                            length=FREE_LENGTH))
+                            length=FREE_LENGTH, precision=precision))
     assert eng.rotating
     assert_no_initial_contacts(eng)
     origin = (0.5 * FREE_SPAN, 6.0)
@@ -203,11 +209,12 @@ def _total_energy(eng, gravity, beta_deg):
 
 
 def _energy_series(variant, dt, gravity, beta_deg, seed, t_end=1.0, n_samples=100):
-    rotation = variant != "rotation-off"
+    rotation = not variant.startswith("rotation-off")
     eng = Engine(make_scene(_energy_grains(seed), dt=dt, gamma_n=0.0,
                             mu=0.5 if variant == "frictional-kernel-mu0" else 0.0,
                             rotation=rotation, base=True, top_wall=True, gravity=gravity,
-                            beta_deg=beta_deg, length=ENERGY_LENGTH, height=ENERGY_HEIGHT))
+                            beta_deg=beta_deg, length=ENERGY_LENGTH, height=ENERGY_HEIGHT,
+                            precision="mixed" if variant.endswith("-mixed") else "double"))
     if variant == "frictional-kernel-mu0":
         _zero_mu(eng)
     else:
@@ -234,6 +241,7 @@ ENERGY_CASES = [
     pytest.param("rotation-off", True, 20.0, id="rotation-off-tilted-20deg"),
     pytest.param("mu0", True, 0.0, id="mu0-gravity"),
     pytest.param("frictional-kernel-mu0", True, 20.0, id="frictional-kernel-mu0-tilted"),
+    pytest.param("rotation-off-mixed", True, 20.0, id="rotation-off-tilted-20deg-mixed"),
 ]
 ENERGY_SEEDS = (3, 4, 5, 6)  # the dt^2 law is checked on the sum over a few configurations:
                              # one run's largest deviation depends on where the contacts fall

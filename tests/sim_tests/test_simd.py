@@ -31,9 +31,10 @@ def _row_args(eng: Engine, first=0, last=None):
             split.chunk_flags, split.mask, split.defer, split.defer_grain, 0)
 
 
-def _engine(rotation: bool) -> Engine:
+def _engine(rotation: bool, precision: str = "double") -> Engine:
     """Some 800 grains, settled: most listed pairs in contact."""
-    eng = Engine(scene_from_dict(small_scene_data(contact={"rotation": rotation},
+    eng = Engine(scene_from_dict(small_scene_data(contact={"rotation": rotation,
+                                                           "precision": precision},
                                                   grains={"n_small": 800, "n_large": 8},
                                                   chute={"length": 40.0, "height": 60.0})))
     eng.advance(1500)
@@ -54,9 +55,10 @@ def _forces(eng: Engine, fn, pieces=1):
 
 
 @pytest.mark.skipif(not _jit.NOALIAS, reason="this Numba has no noalias flag: scalar fallback")
+@pytest.mark.parametrize("precision", ["double", "mixed"])
 @pytest.mark.parametrize("rotation", [True, False], ids=["frictional", "frictionless"])
-def test_row_pass_is_vectorised(rotation):
-    eng = _engine(rotation)
+def test_row_pass_is_vectorised(rotation, precision):
+    eng = _engine(rotation, precision)
     ops = _jit.packed_ops(row_forces, *_row_args(eng))
     assert ops["vdivpd"] >= 1 and ops["vfmadd"] >= 1, ops
     if rotation:  # the frictional law needs r itself: a packed square root
@@ -88,11 +90,12 @@ def test_prefetch_changes_no_value():
     assert touched(a) == a.sum() and np.array_equal(a, before)
 
 
+@pytest.mark.parametrize("precision", ["double", "mixed"])
 @pytest.mark.parametrize("rotation", [True, False], ids=["frictional", "frictionless"])
-def test_row_pass_compiled_scalar_gives_the_same_forces(rotation):
+def test_row_pass_compiled_scalar_gives_the_same_forces(rotation, precision):
     """The fallback (the same source without noalias) and the vectorised pass agree bit for
     bit: the vector lanes do the scalar arithmetic, rounding included."""
-    eng = _engine(rotation)
+    eng = _engine(rotation, precision)
     plain = njit(error_model="numpy", fastmath=_jit.FASTMATH)(row_forces.py_func)
     vectorised = _forces(eng, row_forces)
     assert np.count_nonzero(vectorised) > eng.state.n_mobile / 2  # contacts: nonzero forces
