@@ -558,7 +558,10 @@ def validate_scene(scene: Scene, problems: Problems | None = None, *, load=None)
             _range(p, f"grains.explicit[{k}].x", e.x, 0.0, ch.length, hi_open=True)
         if not p.bad("chute.height"):
             lo_y = 0.0 if ch.base else None
-            _range(p, f"grains.explicit[{k}].y", e.y, lo_y, ch.height if ch.top_wall else None)
+            # a grain whose disk reaches through the top wall starts where no step could
+            # have put it (the wall reflects a centre at height - R)
+            hi_y = ch.height - 0.5 * e.diameter if ch.top_wall else None
+            _range(p, f"grains.explicit[{k}].y", e.y, lo_y, hi_y)
         for key in ("vx", "vy", "omega"):
             v = getattr(e, key)
             if not math.isfinite(v):

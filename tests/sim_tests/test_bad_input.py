@@ -134,6 +134,7 @@ def test_bad_checkpoint_every(value, expected):
     ("protocol.dt='fast'", "protocol.dt"),
     ("contact.gamma_nn=1", "contact.gamma_nn"),
     ("contact.precision='single'", "contact.precision"),
+    ("grains.explicit=[{x = 1.0, y = 99.9}]", "grains.explicit[0].y"),  # through the top wall
 ])
 def test_each_bad_value_class_names_its_key(assignment, key):
     rc, lines = _sim_run(["--show-scene", "--set", assignment])

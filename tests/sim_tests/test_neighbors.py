@@ -195,9 +195,14 @@ def test_the_bound_holds_when_the_fastest_grains_along_x_and_y_differ():
 
 def test_a_grain_starting_above_the_top_wall_is_reflected_and_its_contact_listed():
     """A grain whose centre starts above its ceiling (top - R) is moved back below it by
-    more than its step; the bound must count that move, so the contact it makes is listed."""
-    eng = _free_grains([dict(x=5.0, y=40.0), dict(x=5.0, y=38.2), dict(x=12.0, y=2.0)],
+    more than its step; the bound must count that move, so the contact it makes is listed.
+    (A scene cannot start a grain there, `sim.config`; a state can, e.g. one restored from
+    another program's output: the kernels' defence is tested.)"""
+    eng = _free_grains([dict(x=5.0, y=39.5), dict(x=5.0, y=38.2), dict(x=12.0, y=2.0)],
                        top_wall=True, height=40.0)
+    eng.state.y[eng.grain_order.tolist().index(0)] = 40.0
+    eng._rebuild()
+    eng._evaluate_forces()
     for _ in range(20):
         eng.advance(1)
         assert _contacts(eng) <= _engine_pairs(eng)
