@@ -9,9 +9,9 @@ rotation (x, y, the damping velocity's two components, the damping spin), four w
 y_build) as one word and its damping velocity (vdx, vdy) as another: three gathers a slot
 with rotation, two without. The separation is then the slot's separation at the build
 (``rows.base_dx``, ``rows.base_dy``, double, stored by the layout's fill) plus the
-difference of the two displacements, so float32 rounds only the displacement (|d| < a few
-skins between builds: ~1e-8 absolute), not the position (~75: 4e-6). The spins, every
-force sum and the integration stay double. Measured on the base scene
+difference of the two displacements, so float32 rounds only the displacement (at most 1.0,
+`MIXED_TRAVEL`: by 3e-8 at most), not the position (~75: 4e-6), and the damping velocity
+(by 6e-8 of itself). The spins, every force sum and the integration stay double. Measured on the base scene
 (`scripts/bench_step.py`): a step costs 0.97 of the double one with rotation, 0.94 without
 (the scatter of the partners' terms, the lanes' sums and the rest of the step are
 unchanged); the forces differ from the double pass's by ~1e-6 of the largest force, and
