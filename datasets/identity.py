@@ -5,8 +5,8 @@ grains do, and nothing else. Left out are the seed (it picks one realisation of 
 scene), the run length (``protocol.steps``: a longer run of the same scene is the same
 experiment, observed for longer), and the bookkeeping that changes how a run is computed
 or stored but not its physics (the scene's ``name``, every ``output.*`` setting, the
-neighbour list's ``neighbor.*`` settings, ``parallel.*``). Averages over runs are taken
-only within one scene key.
+neighbour list's ``neighbor.*`` settings, ``parallel.*``, the force loop's
+``contact.precision``). Averages over runs are taken only within one scene key.
 
 A run's *trajectory key* names one realisation: its scene key and its seed, or, for a run
 started from another run's state, its scene key and that parent state (parent run and
@@ -35,6 +35,10 @@ NON_PHYSICAL = (
     ("output", None),
     ("neighbor", None),
     ("parallel", None),
+    # double or mixed: how the force loop reads the partners' data, whose errors are within
+    # the integrator's (scripts/bench_accuracy.py); a scene recorded before the key existed
+    # keeps its key
+    ("contact", "precision"),
 )
 
 KEY_LENGTH = 16  # hex digits of the sha256 kept: 64 bits

@@ -68,7 +68,6 @@ from sim.engine import Engine, UnstableRunError  # noqa: E402
 
 REF_DT = 1e-4
 VARIANTS = ("predicted", "half_step")
-DEFAULT = ("predicted", 1e-3, 0.3)
 
 
 # ------------------------------------------------------------------------------------------

@@ -600,9 +600,12 @@ class Engine:
     # +inf, so the next drift takes the ranges, and the run goes on as it would have)
     # (nor the packed partner data of mixed precision: the drift that opens the next call
     # writes them from the restored state, sim.kernels.partners)
+    # (nor whether the scene is in mixed precision: the scene says it, and the shapes of
+    # mixed precision's arrays refuse a checkpoint of the other kind; older checkpoints have
+    # no such value)
     _CHECKPOINT_SKIP = frozenset({"scene", "rng", "state", "_band_grain", "_band_start",
                                   "_band_x_ref", "_band_y_ref", "_part_step", "_disp_bound",
-                                  "_pxy", "_pvd"})
+                                  "_pxy", "_pvd", "_mixed"})
     # values the scene alone fixes when the engine is made (never changed after): a
     # checkpoint with others is of another scene, whose arrays this engine would read by its
     # own rules (e.g. another skin's bands, or damping velocities of another kind, in arrays

@@ -30,8 +30,11 @@ def _with(path: str, value) -> dict:
 
 @pytest.mark.parametrize("path, value", [
     ("seed", 2), ("name", "other"), ("protocol.steps", 10), ("output.interval", 7),
-    ("output.grain_fields", []), ("neighbor.skin", 0.5), ("parallel.threads", 2)])
+    ("output.grain_fields", []), ("neighbor.skin", 0.5), ("parallel.threads", 2),
+    ("contact.precision", "mixed"), ("contact.precision", "double")])
 def test_the_scene_key_ignores_what_is_not_physics(path, value):
+    """(SCENE has no contact.precision, as a scene recorded before the key existed: its key
+    is that of the same scene in either precision.)"""
     assert identity.scene_key(_with(path, value)) == identity.scene_key(SCENE)
 
 

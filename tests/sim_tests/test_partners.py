@@ -81,19 +81,20 @@ def test_mixed_forces_are_the_double_forces_to_float32_rounding(rotation):
     assert eng._pxy.size == s.n and np.all(eng._pxy[m:] == 0)
 
 
-def _run(threads, rotation=True):
-    eng = _mixed_engine(rotation, parallel={"threads": threads})
+def _run(threads):
+    eng = _mixed_engine(parallel={"threads": threads})
     eng.advance(500)
     eng.tilt()
     eng.advance(400)
     return eng
 
 
-@pytest.mark.parametrize("rotation", [True, False], ids=["frictional", "frictionless"])
-def test_a_mixed_run_does_not_depend_on_the_thread_count(rotation):
-    one, two = _run(1, rotation), _run(2, rotation)
+def test_a_mixed_run_does_not_depend_on_the_thread_count():
+    """(The frictional law only: each threaded variant compiles for ~40 s, and the packing
+    the threads share out, in the drift, is the same for both laws.)"""
+    one, two = _run(1), _run(2)
     assert one.rebuilds == two.rebuilds > 3
-    for k in ("x", "y", "vx", "vy", "fx", "fy") + (("omega", "torque") if rotation else ()):
+    for k in ("x", "y", "vx", "vy", "fx", "fy", "omega", "torque"):
         assert getattr(one.state, k).tobytes() == getattr(two.state, k).tobytes(), k
 
 
@@ -125,6 +126,7 @@ def test_a_double_checkpoint_without_the_mixed_arrays_restores():
     for key in ("engine._x_build", "engine._y_build", "engine._row_base_dx",
                 "engine._row_base_dy", "engine._travel"):
         assert arrays.pop(key).size == 0
+    assert not [k for k in scalars if "mixed" in k]  # nor a value an older one lacks
     b = Engine(scene)
     b.restore_state(arrays, scalars)
     for eng in (a, b):
@@ -215,3 +217,45 @@ def test_grains_in_free_flight_keep_small_displacements_in_mixed_precision(preci
     else:  # a build every MIXED_TRAVEL / step steps
         assert eng.rebuilds - built == int(3000 * step / MIXED_TRAVEL)
         assert MIXED_TRAVEL - 100 * step < worst <= MIXED_TRAVEL
+
+
+def test_a_restore_keeps_the_travel_since_the_build():
+    """The travel bound is part of the state: a run restored half-way to its next build by
+    travel rebuilds where the uninterrupted one does (the two grains in free flight, whose
+    builds only the bound makes)."""
+    grains = [dict(x=2.0, y=10.0, vx=0.7, vy=0.3), dict(x=2.0, y=11.5, vx=0.7, vy=0.3)]
+    data = free_grains_data(grains)
+    data["contact"] = {"precision": "mixed"}
+    scene = scene_from_dict(data)
+    a = Engine(scene)
+    a.advance(700)
+    assert 0.3 < a._travel[0] < 1.0
+    arrays, scalars = a.checkpoint_state()
+    b = Engine(scene)
+    b.restore_state(arrays, json.loads(json.dumps(scalars)))
+    for eng in (a, b):
+        eng.advance(2000)
+    assert a.rebuilds == b.rebuilds and a.rebuilds >= 3
+    assert a.state.x.tobytes() == b.state.x.tobytes()
+
+
+@pytest.mark.parametrize("damping", ["half_step", "predicted"])
+def test_a_damped_frictional_collision_ends_as_in_double_precision(damping):
+    """A run-level check of the packed damping velocities: an oblique damped collision of a
+    small and a large disk (normal damping and the transverse force, both fed by vd) ends
+    with the velocities and spins of the double run to float32 rounding; a word one step
+    stale would be off by dt-sized relative amounts."""
+    grains = [dict(x=5.0, y=10.0, vx=1.5, vy=0.0, diameter=1.0),
+              dict(x=6.5, y=10.45, vx=-0.5, vy=0.0, diameter=2.0)]
+    out = {}
+    for precision in ("double", "mixed"):
+        data = free_grains_data(grains)
+        data["contact"] = {"precision": precision}
+        data["protocol"]["damping_velocity"] = damping
+        eng = Engine(scene_from_dict(data))
+        eng.advance(1500)
+        s = eng.state
+        out[precision] = np.concatenate([s.vx[:2], s.vy[:2], s.omega[:2]])
+    assert np.abs(out["double"][4:]).max() > 0.05  # the collision spun the disks
+    diff = np.abs(out["mixed"] - out["double"]).max()
+    assert 0.0 < diff < 1e-6, diff

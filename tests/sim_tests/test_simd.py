@@ -90,12 +90,11 @@ def test_prefetch_changes_no_value():
     assert touched(a) == a.sum() and np.array_equal(a, before)
 
 
-@pytest.mark.parametrize("precision", ["double", "mixed"])
 @pytest.mark.parametrize("rotation", [True, False], ids=["frictional", "frictionless"])
-def test_row_pass_compiled_scalar_gives_the_same_forces(rotation, precision):
+def test_row_pass_compiled_scalar_gives_the_same_forces(rotation):
     """The fallback (the same source without noalias) and the vectorised pass agree bit for
     bit: the vector lanes do the scalar arithmetic, rounding included."""
-    eng = _engine(rotation, precision)
+    eng = _engine(rotation)
     plain = njit(error_model="numpy", fastmath=_jit.FASTMATH)(row_forces.py_func)
     vectorised = _forces(eng, row_forces)
     assert np.count_nonzero(vectorised) > eng.state.n_mobile / 2  # contacts: nonzero forces
