@@ -49,7 +49,6 @@ SURFACE_COLUMN_WIDTH = 2.0
 # Threads beyond this share nothing more out (a grain's slab marks are bits of a uint64).
 MAX_THREADS = 64
 _EMPTY = np.zeros(0)  # the angular arrays of a scene without rotation (never touched)
-_EMPTY_WORDS = np.zeros(0, np.uint64)  # the packed partner data of a scene in double precision
 
 
 class UnstableRunError(RuntimeError):
@@ -135,8 +134,7 @@ class Engine:
         # displacements and damping velocities the row pass reads (sim.kernels.partners)
         n_all = self.state.n if self._mixed else 0
         self._x_build, self._y_build = np.zeros(n_all), np.zeros(n_all)
-        self._pxy = np.zeros(n_all, np.uint64) if self._mixed else _EMPTY_WORDS
-        self._pvd = np.zeros(n_all, np.uint64) if self._mixed else _EMPTY_WORDS
+        self._pxy, self._pvd = np.zeros(n_all, np.uint64), np.zeros(n_all, np.uint64)
         # ... and the bound on the displacements since the build that keeps them small
         self._travel = np.zeros(1 if self._mixed else 0)
         # velocities the damping forces see (sim.kernels.integrate); 0 for base disks

@@ -278,7 +278,7 @@ def parameters(contact, rotating):
     """The law's parameters from a scene's [contact] section (``gamma_n``, ``gamma_s``,
     ``mu``, ``precision``), for the variant with (``rotating``) or without the transverse
     force."""
-    mixed = getattr(contact, "precision", "double") == "mixed"
+    mixed = contact.precision == "mixed"
     if rotating:
         cls = LJFrictionalMixed if mixed else LJFrictional
         return cls(float(contact.gamma_n), float(contact.gamma_s), float(contact.mu))

@@ -37,7 +37,7 @@ from sim.kernels import contact
 from sim.kernels._jit import exact_helper, exact_inline, exact_simd, helper, inline
 from sim.kernels.floatbits import bits_float, float_bits
 from sim.kernels.layout import GRAIN_BLOCK
-from sim.kernels.partners import pack_pair
+from sim.kernels.partners import pack_grain
 from sim.kernels.status import BELOW_BASE, DIAG_GRAIN, NONFINITE, OK, TOO_FAST
 
 # Columns of a block's (n_layers, 5) profile sums: sums of vx and omega, grain count,
@@ -324,14 +324,12 @@ def move(g, a0, a1, p):
             x[i] = x[i] + dt * vx[i]
             y[i] = y[i] + dt * vy[i]
     else:
-        x_build, y_build, vdx, vdy, pxy, pvd = g.x_build, g.y_build, g.vdx, g.vdy, g.pxy, g.pvd
         for i in range(np.uint64(a0), np.uint64(a1)):
             xi = x[i] + dt * vx[i]
             yi = y[i] + dt * vy[i]
             x[i] = xi
             y[i] = yi
-            pxy[i] = pack_pair(xi - x_build[i], yi - y_build[i])
-            pvd[i] = pack_pair(vdx[i], vdy[i])
+            pack_grain(g, i, xi, yi)
 
 
 @exact_helper
@@ -411,8 +409,7 @@ def drift_careful(g, a0, a1, p):
         x[i] = xi
         y[i] = yi
         if g.pxy.size > 0:  # mixed precision (`move`)
-            g.pxy[i] = pack_pair(xi - g.x_build[i], yi - g.y_build[i])
-            g.pvd[i] = pack_pair(g.vdx[i], g.vdy[i])
+            pack_grain(g, i, xi, yi)
     return status, bad, longest_x, longest_y
 
 

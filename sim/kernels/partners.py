@@ -131,14 +131,19 @@ def far_travelled(w):
     return w.travel.size > 0 and w.travel[0] > MIXED_TRAVEL
 
 
+@inline
+def pack_grain(g, i, x_i, y_i):
+    """Grain i's words for its position (x_i, y_i): the displacement since the build and
+    the damping velocity (`pack`, the drift, the build)."""
+    g.pxy[i] = pack_pair(x_i - g.x_build[i], y_i - g.y_build[i])
+    g.pvd[i] = pack_pair(g.vdx[i], g.vdy[i])
+
+
 @exact_simd
 def pack(g):
     """The packed displacement since the build and damping velocity of every grain."""
-    x, y, x_build, y_build, vdx, vdy = g.x, g.y, g.x_build, g.y_build, g.vdx, g.vdy
-    pxy, pvd = g.pxy, g.pvd
-    for i in range(np.uint64(0), np.uint64(pxy.size)):
-        pxy[i] = pack_pair(x[i] - x_build[i], y[i] - y_build[i])
-        pvd[i] = pack_pair(vdx[i], vdy[i])
+    for i in range(np.uint64(0), np.uint64(g.pxy.size)):
+        pack_grain(g, i, g.x[i], g.y[i])
 
 
 @helper
@@ -149,5 +154,4 @@ def store_build(g):
     for i in range(g.x_build.size):
         g.x_build[i] = g.x[i]
         g.y_build[i] = g.y[i]
-        g.pxy[i] = 0  # (+0.0, +0.0)
-        g.pvd[i] = pack_pair(g.vdx[i], g.vdy[i])
+        pack_grain(g, i, g.x[i], g.y[i])
