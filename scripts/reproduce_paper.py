@@ -42,6 +42,8 @@ GROUPS = {
 }
 #: The paper's base-case slope, and where the shifted sweeps put it (Fig. 2, the layer).
 BASE_BETA = {"paper": 20.0, "shifted": 28.0}
+# The largest sweep `open_completed` reads into memory at once (larger ones stay lazy).
+IN_MEMORY_BYTES = 64 * 2**20
 SETTING_TEXT = {"paper": "the paper's parameters", "shifted": "slopes shifted by +8°"}
 #: Which figures each group draws.
 FIGS_OF = {"beta": (1, 2, 3, 4, 12, 13), "snapshots": (5, 6), "rotation": (7, 8, 9),
@@ -206,7 +208,12 @@ def open_completed(files: list[str]):
     if keep.size == 0:
         ds.close()
         return None
-    return ds.isel(run=keep) if keep.size < ds.sizes["run"] else ds
+    ds = ds.isel(run=keep) if keep.size < ds.sizes["run"] else ds
+    # A sweep this small is read once: the figures and claims compute a few hundred
+    # results from the same runs, each through a dask graph of its own, whose overhead
+    # then outweighs the arithmetic (quick mode, 26 figures and 36 claims: 32 -> 12 s).
+    # Larger sweeps stay lazy.
+    return ds.load() if ds.nbytes <= IN_MEMORY_BYTES else ds
 
 
 def base_runs(beta_runs, setting: str):

@@ -127,3 +127,21 @@ def test_opening_runs_says_what_it_skipped(tmp_path, capsys):
         ds.close()
     err = capsys.readouterr().err
     assert "opening 3 runs:" in err and "broken.nc" in err
+
+
+def test_a_small_sweep_is_read_into_memory_and_a_large_one_stays_lazy(tmp_path, monkeypatch):
+    from analysis import synthetic as syn
+
+    rp = _script()
+    files = [str(p) for p in syn.write_runs(tmp_path, syn.ensemble(2, n_time=5, t_end=40.0))]
+    small = rp.open_completed(files)
+    try:
+        assert small["mean_vx"].chunks is None  # numpy-backed: read once
+    finally:
+        small.close()
+    monkeypatch.setattr(rp, "IN_MEMORY_BYTES", 0)
+    large = rp.open_completed(files)
+    try:
+        assert large["mean_vx"].chunks is not None  # dask-backed, nothing read yet
+    finally:
+        large.close()
