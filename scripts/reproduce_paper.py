@@ -2,7 +2,7 @@
 """Reproduce Hirshfeld & Rapaport (1997): run the sweeps, draw Figs. 1-13, write the report.
 
     python scripts/reproduce_paper.py                 # runs/paper, figures/, results/report.md
-    python scripts/reproduce_paper.py --quick         # small scenes, a few minutes
+    python scripts/reproduce_paper.py --quick         # small scenes: 2 min the first time, 30 s after
     python scripts/reproduce_paper.py --no-run        # figures + report from finished runs
     python scripts/reproduce_paper.py --figures docs/reproduction \\
         --report docs/reproduction/report.md          # the committed reproduction
