@@ -190,8 +190,8 @@ def open_group(out: Path, sweep_name: str):
 
 
 def open_completed(files: list[str]):
-    """The completed runs among `files`, opened as one ensemble, or None (also used by
-    scripts/onset_study.py)."""
+    """The completed runs among `files`, opened as one ensemble (read into memory when it
+    holds at most IN_MEMORY_BYTES), or None (also used by scripts/onset_study.py)."""
     import numpy as np
 
     import analysis
